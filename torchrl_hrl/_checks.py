@@ -22,6 +22,10 @@ def check_goal_dims(goal_dims: Sequence[int], obs_dim: int | None = None, name: 
     """
     if isinstance(goal_dims, (int, str)) or not isinstance(goal_dims, Sequence | torch.Tensor):
         raise ValueError(f"{name} must be a sequence of observation indices, got {goal_dims!r}")
+    if isinstance(goal_dims, torch.Tensor):
+        goal_dims = goal_dims.tolist()
+    if any(isinstance(d, bool) or int(d) != d for d in goal_dims):
+        raise ValueError(f"{name} must hold integer indices, got {list(goal_dims)}")
     dims = [int(d) for d in goal_dims]
     if not dims:
         raise ValueError(f"{name} must name at least one observation dimension")
@@ -40,7 +44,12 @@ def check_goal_dims(goal_dims: Sequence[int], obs_dim: int | None = None, name: 
 
 def check_key(key, name: str) -> NestedKey:
     """Return ``key`` unravelled, or raise TypeError if it is not a str or tuple of str."""
-    try:
-        return unravel_key(key)
-    except Exception as err:
-        raise TypeError(f"{name} must be a NestedKey (str or tuple of str), got {key!r}") from err
+    # unravel_key alone drops non-str tuple entries silently, so check the structure first.
+    def valid(k) -> bool:
+        if isinstance(k, str):
+            return bool(k)
+        return isinstance(k, tuple) and len(k) > 0 and all(valid(x) for x in k)
+
+    if not valid(key):
+        raise TypeError(f"{name} must be a NestedKey (a non-empty str or tuple of str), got {key!r}")
+    return unravel_key(key)

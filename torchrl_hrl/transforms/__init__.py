@@ -1,1 +1,6 @@
-"""transforms"""
+"""Env and replay-buffer transforms: HIRO's goal transition and intrinsic reward, ..."""
+
+from torchrl_hrl.transforms.goal_transition import GoalTransition
+from torchrl_hrl.transforms.intrinsic_reward import IntrinsicReward
+
+__all__ = ["GoalTransition", "IntrinsicReward"]
