@@ -1,0 +1,183 @@
+"""HIRO on the point navigation task: two-level TD3 with off-policy goal correction.
+
+    python recipes/hiro_point.py                      # the default run (about 2-3 min on 2 cores)
+    python recipes/hiro_point.py --preset smoke       # under a minute, what CI runs
+    python recipes/hiro_point.py --preset paper       # HIRO's agent settings (300-300 nets, ...)
+    python recipes/hiro_point.py --out runs/x --resume   # continue a run from its checkpoint
+
+Writes config.json, metrics.csv, summary.json, checkpoint.pt, learning_curve.png and
+trajectory.png into --out (default runs/hiro_point/<timestamp>).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import tyro
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
+
+from torchrl_hrl.envs import PointNavEnv
+from torchrl_hrl.experiment import (MetricsWriter, load_checkpoint, rng_state, run_dir,
+                                    save_checkpoint, set_rng_state, write_config, write_json)
+from torchrl_hrl.hiro import make_hiro
+from torchrl_hrl.plotting import plot_curves, plot_topdown
+
+
+@dataclass
+class Config:
+    preset: Literal["default", "smoke", "paper"] = "default"
+    out: str | None = None
+    resume: bool = False
+    seed: int = 0
+    logger: str = "csv"  # or tensorboard / wandb (TorchRL loggers)
+    # task
+    maze: Literal["open", "u"] = "open"
+    max_steps: int = 50
+    eval_target: tuple[float, float] = (8.0, 8.0)
+    # budget
+    total_frames: int = 24_000
+    num_envs: int = 8
+    frames_per_batch: int = 400
+    warmup_frames: int = 2_000
+    low_updates_per_frame: float = 0.25
+    high_updates_per_segment: float = 1.0
+    eval_every: int = 4_000
+    eval_episodes: int = 20
+    checkpoint_every: int = 8_000
+    # agent
+    c: int = 10
+    goal_bound: float = 5.0
+    num_cells: tuple[int, ...] = (64, 64)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    batch_size: int = 128
+    buffer_size: int = 200_000
+    low_noise: float = 0.2  # std of the low-level exploration, fraction of the action half-range
+    high_noise: float = 0.3  # std of the goal exploration, fraction of the goal half-range
+    high_reward_scale: float = 0.1
+    correction: bool = True
+
+
+PRESETS = {
+    "default": {},
+    "smoke": dict(total_frames=2_400, warmup_frames=800, eval_every=1_200, eval_episodes=5,
+                  checkpoint_every=1_200, num_cells=(32, 32)),
+    # HIRO's agent (300-300, lr 1e-4/1e-3, batch 100, updates every step / every c steps);
+    # the noise fractions are the paper's sigma = 1 over Ant's +-30 actions and +-10 goals.
+    "paper": dict(num_cells=(300, 300), actor_lr=1e-4, critic_lr=1e-3, batch_size=100,
+                  low_updates_per_frame=1.0, high_updates_per_segment=1.0, low_noise=1 / 30,
+                  high_noise=0.1, num_envs=1, frames_per_batch=100, total_frames=200_000,
+                  eval_every=10_000, checkpoint_every=20_000),
+}
+
+
+def parse_config(argv: list[str]) -> Config:
+    """``--preset`` picks the defaults; any other flag overrides them."""
+    preset = "default"
+    if "--preset" in argv:
+        preset = argv[argv.index("--preset") + 1]
+    if preset not in PRESETS:
+        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
+    return tyro.cli(Config, default=base, args=argv)
+
+
+def make_env(cfg: Config, num_envs: int, target=None) -> PointNavEnv:
+    return PointNavEnv(batch_size=[num_envs], maze=None if cfg.maze == "open" else cfg.maze,
+                       max_steps=cfg.max_steps, target=target)
+
+
+def evaluate(agent, cfg: Config) -> tuple[dict[str, float], torch.Tensor]:
+    """Deterministic episodes on the evaluation target from fixed seeded starts."""
+    env = agent.wrap_env(make_env(cfg, cfg.eval_episodes, target=cfg.eval_target))
+    env.set_seed(cfg.seed + 10_000)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td = env.rollout(cfg.max_steps, agent.policy, break_when_any_done=False)
+    final = td["next"][:, -1]
+    metrics = {
+        "eval/success": final["success"].float().mean().item(),
+        "eval/final_distance": (final["observation"] - final["target"]).norm(dim=-1).mean().item(),
+        "eval/return": td["next", "reward"].sum(-2).mean().item(),
+    }
+    return metrics, td[0]
+
+
+def main(cfg: Config) -> dict:
+    out = run_dir("hiro_point", cfg.out)
+    torch.manual_seed(cfg.seed)
+    gb = cfg.goal_bound
+    agent = make_hiro(
+        make_env(cfg, cfg.num_envs), goal_dims=[0, 1], goal_low=[-gb, -gb], goal_high=[gb, gb],
+        c=cfg.c, high_keys=("observation", "target"), num_cells=cfg.num_cells,
+        actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, batch_size=cfg.batch_size,
+        buffer_size=cfg.buffer_size, low_sigma=cfg.low_noise, high_sigma=cfg.high_noise * gb,
+        high_reward_scale=cfg.high_reward_scale, correction=cfg.correction,
+    )
+    frames, wall_before, ckpt_path = 0, 0.0, out / "checkpoint.pt"
+    if cfg.resume:
+        state = load_checkpoint(ckpt_path)
+        agent.load_state_dict(state["agent"])
+        set_rng_state(state["rng"])
+        frames, wall_before = int(state["frames"]), float(state["wall_seconds"])
+        agent.segments.reset()  # the collector starts fresh episodes
+    write_config(out, cfg)
+    log = MetricsWriter(out, logger=cfg.logger, exp_name="hiro_point",
+                        resume_frames=frames if cfg.resume else None)
+    agent.env.set_seed(cfg.seed + frames)
+    collector = Collector(agent.env, agent.policy, frames_per_batch=cfg.frames_per_batch,
+                          total_frames=max(cfg.total_frames - frames, 1),
+                          auto_register_policy_transforms=False)
+    start, eval_metrics, last_traj = time.time(), {}, None
+    bar = tqdm(total=cfg.total_frames, initial=frames, unit="f", desc="hiro_point")
+    for batch in collector:
+        if frames >= cfg.total_frames:
+            break
+        frames += batch.numel()
+        added = agent.extend(batch)
+        train = {}
+        if frames >= cfg.warmup_frames:
+            train = agent.update(low_updates=round(batch.numel() * cfg.low_updates_per_frame),
+                                 high_updates=round(added * cfg.high_updates_per_segment))
+        collector.update_policy_weights_()
+        elapsed = wall_before + time.time() - start
+        if frames // cfg.eval_every > (frames - batch.numel()) // cfg.eval_every or frames >= cfg.total_frames:
+            eval_metrics, last_traj = evaluate(agent, cfg)
+            log.log({**train, **eval_metrics, "time/wall_seconds": elapsed,
+                     "time/frames_per_second": frames / max(elapsed, 1e-9)}, frames)
+        if frames // cfg.checkpoint_every > (frames - batch.numel()) // cfg.checkpoint_every:
+            save_checkpoint(ckpt_path, {"agent": agent.state_dict(), "rng": rng_state(),
+                                        "frames": frames, "wall_seconds": elapsed})
+        bar.update(batch.numel())
+        bar.set_postfix(fps=f"{frames / max(elapsed, 1e-9):.0f}",
+                        success=f"{eval_metrics.get('eval/success', float('nan')):.2f}")
+    bar.close()
+    collector.shutdown()
+    wall = wall_before + time.time() - start
+    save_checkpoint(ckpt_path, {"agent": agent.state_dict(), "rng": rng_state(), "frames": frames,
+                                "wall_seconds": wall})
+    plot_curves(out / "learning_curve.png", {"HIRO": log.series("eval/success")},
+                ylabel="evaluation success", title=f"HIRO, point task ({cfg.maze}), seed {cfg.seed}")
+    if last_traj is not None:
+        refreshed = last_traj["goal_refreshed"].squeeze(-1)
+        env = make_env(cfg, 1)
+        plot_topdown(out / "trajectory.png",
+                     positions=torch.cat([last_traj["observation"][:1], last_traj["next", "observation"]]),
+                     subgoals=(last_traj["observation"] + last_traj["goal"])[refreshed],
+                     target=cfg.eval_target, walls=env.walls, success_radius=env.success_radius,
+                     title="deterministic evaluation episode")
+    summary = {**eval_metrics, "frames": frames, "wall_seconds": wall,
+               "frames_per_second": frames / max(wall, 1e-9), "seed": cfg.seed, "preset": cfg.preset}
+    write_json(out / "summary.json", summary)
+    print(f"summary: {summary}\nwritten to {out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(parse_config(sys.argv[1:]))

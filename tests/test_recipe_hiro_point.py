@@ -1,0 +1,76 @@
+"""recipes/hiro_point.py: smoke run, same-seed determinism, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from recipes_util import RECIPES, load_recipe
+
+recipe = load_recipe("hiro_point")
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def tiny(out, **overrides):
+    args = ["--preset", "smoke", "--out", str(out), "--total-frames", "1600", "--warmup-frames", "400",
+            "--eval-every", "800", "--checkpoint-every", "800"]
+    for k, v in overrides.items():
+        flag = f"--{k.replace('_', '-')}"
+        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    return recipe.parse_config(args)
+
+
+def test_smoke_preset_writes_everything(tmp_path):
+    """The CI smoke run, as a user runs it."""
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, str(RECIPES / "hiro_point.py"), "--preset", "smoke", "--out", str(out)],
+                   check=True, timeout=120)
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
+                 "trajectory.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 2400
+    assert 0.0 <= summary["eval/success"] <= 1.0
+    assert summary["wall_seconds"] > 0
+    assert "eval/success" in rows(out / "metrics.csv")[0]
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a = recipe.main(tiny(tmp_path / "a"))
+    b = recipe.main(tiny(tmp_path / "b"))
+    ra, rb = rows(tmp_path / "a" / "metrics.csv"), rows(tmp_path / "b" / "metrics.csv")
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
+    assert strip(ra) == strip(rb)
+    assert a["eval/return"] == b["eval/return"]
+    c = recipe.main(tiny(tmp_path / "c", seed=1))
+    assert c["eval/return"] != a["eval/return"]
+
+
+def test_resume_continues_frames_and_metrics(tmp_path):
+    out = tmp_path / "run"
+    recipe.main(tiny(out, total_frames=800))
+    first = rows(out / "metrics.csv")
+    summary = recipe.main(tiny(out, total_frames=1600, resume=True))
+    after = rows(out / "metrics.csv")
+    assert summary["frames"] == 1600
+    # The rows before the resume are kept as they were (new columns may appear, empty there).
+    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first)] == first
+    assert [float(r["frames"]) for r in after] == [800.0, 1600.0]
+
+
+def test_resume_without_checkpoint_fails_clearly(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        recipe.main(tiny(tmp_path / "empty", resume=True))
+
+
+def test_unknown_preset_is_rejected():
+    with pytest.raises(SystemExit, match="--preset must be one of"):
+        recipe.parse_config(["--preset", "huge"])

@@ -1,0 +1,118 @@
+"""One gradient step of a TorchRL actor-critic loss, with TD3's delayed actor and targets.
+
+TorchRL ships the losses (TD3Loss, DDPGLoss, SACLoss, ...) and SoftUpdate but leaves the
+optimiser step to each script; a hierarchy runs two of them, so the step lives here once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+from torchrl_hrl._checks import check_positive_int
+
+
+class OffPolicyUpdater:
+    """Optimises a TorchRL off-policy loss module: critic every step, actor and targets every ``policy_delay``.
+
+    ``"loss_actor"`` drives the actor's parameters (``loss.actor_network_params``); every other
+    ``"loss_*"`` entry is summed into the critic loss over the remaining trainable parameters.
+    That covers TD3Loss (``loss_qvalue``), DDPGLoss (``loss_value``) and SACLoss
+    (``loss_qvalue``, ``loss_alpha``).
+
+    Args:
+        loss: a TorchRL loss module with ``actor_network_params``.
+
+    Keyword Args:
+        actor_lr / critic_lr: Adam learning rates.
+        gamma: discount, set through ``loss.make_value_estimator``.
+        tau: SoftUpdate's rate for the target networks.
+        policy_delay: actor and target updates every this many critic updates (TD3: 2).
+        name: used in error messages (for example ``"low"``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl.objectives import TD3Loss
+        >>> from torchrl_hrl.modules.networks import make_actor, make_critic
+        >>> spec = Bounded(-1.0, 1.0, shape=(2,))
+        >>> loss = TD3Loss(make_actor(["observation"], "action", spec, 3, num_cells=(8,)),
+        ...                make_critic(["observation", "action"], 5, num_cells=(8,)), action_spec=spec)
+        >>> updater = OffPolicyUpdater(loss, actor_lr=1e-3, critic_lr=1e-3)
+        >>> batch = TensorDict(observation=torch.randn(4, 3), action=torch.rand(4, 2),
+        ...     next=TensorDict(observation=torch.randn(4, 3), reward=torch.randn(4, 1),
+        ...     done=torch.zeros(4, 1, dtype=torch.bool), terminated=torch.zeros(4, 1, dtype=torch.bool),
+        ...     batch_size=[4]), batch_size=[4])
+        >>> sorted(updater.step(batch).keys())
+        ['loss_actor', 'loss_qvalue']
+    """
+
+    def __init__(
+        self,
+        loss: LossModule,
+        *,
+        actor_lr: float = 1e-4,
+        critic_lr: float = 1e-3,
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        policy_delay: int = 2,
+        name: str = "",
+    ):
+        if not hasattr(loss, "actor_network_params"):
+            raise TypeError(f"loss must be an actor-critic LossModule with actor_network_params, got {type(loss).__name__}")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        self.loss = loss
+        self.name = name
+        self.policy_delay = check_positive_int(policy_delay, "policy_delay")
+        loss.make_value_estimator(gamma=gamma)
+        self.target_updater = SoftUpdate(loss, tau=tau)
+        actor_params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+        actor_ids = {id(p) for p in actor_params}
+        critic_params = [p for p in loss.parameters() if p.requires_grad and id(p) not in actor_ids]
+        self.actor_params, self.critic_params = actor_params, critic_params
+        self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr)
+        self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr)
+        self.num_updates = 0
+
+    def step(self, batch: TensorDictBase) -> TensorDictBase:
+        """One update on ``batch``; returns the detached losses."""
+        out = self.loss(batch)
+        critic_loss = sum(v for k, v in out.items() if k.startswith("loss_") and k != "loss_actor")
+        update_actor = self.num_updates % self.policy_delay == 0
+        total = critic_loss + out["loss_actor"] if update_actor else critic_loss
+        if not math.isfinite(total.item()):
+            raise FloatingPointError(
+                f"{self.name or 'loss'}: non-finite loss {total.item()} at update {self.num_updates}: "
+                + ", ".join(f"{k}={v.item():.4g}" for k, v in out.items() if k.startswith("loss_"))
+            )
+        self.critic_optim.zero_grad(set_to_none=True)
+        if update_actor:
+            self.actor_optim.zero_grad(set_to_none=True)
+        total.backward()
+        self.critic_optim.step()
+        if update_actor:
+            self.actor_optim.step()
+            self.target_updater.step()
+        self.num_updates += 1
+        return TensorDict({k: v.detach() for k, v in out.items() if k.startswith("loss_")}, batch_size=[])
+
+    def state_dict(self) -> dict:
+        return {
+            "loss": self.loss.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.num_updates = int(state["num_updates"])
