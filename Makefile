@@ -20,6 +20,7 @@ train: $(STAMP)
 	$(PY) recipes/hiro_point.py $(ARGS)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q $(ARGS)
 
 lint: $(STAMP)

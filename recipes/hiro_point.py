@@ -24,8 +24,16 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from torchrl_hrl.envs import PointNavEnv
-from torchrl_hrl.experiment import (MetricsWriter, load_checkpoint, rng_state, run_dir,
-                                    save_checkpoint, set_rng_state, write_config, write_json)
+from torchrl_hrl.experiment import (
+    MetricsWriter,
+    load_checkpoint,
+    rng_state,
+    run_dir,
+    save_checkpoint,
+    set_rng_state,
+    write_config,
+    write_json,
+)
 from torchrl_hrl.hiro import make_hiro
 from torchrl_hrl.plotting import plot_curves, plot_topdown
 

@@ -13,8 +13,8 @@ from torchrl.collectors import Collector
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs import Compose, StepCounter, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
-from torchrl_hrl.envs import PointNavEnv
 
+from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.modules import GoalRefresh, make_goal_exploration
 
 GOAL_SPEC = Bounded(-3.0, 3.0, shape=(2,))

@@ -33,10 +33,10 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.utils import check_env_specs, step_mdp
-from torchrl_hrl.envs import PointNavEnv
 
 import torchrl_hrl.transforms.goal_transition as goal_transition_module
 import torchrl_hrl.transforms.intrinsic_reward as intrinsic_reward_module
+from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.transforms import GoalTransition, IntrinsicReward
 
 EPS32 = torch.finfo(torch.float32).eps

@@ -59,8 +59,8 @@ def test_actor_updates_are_delayed():
     mid = [p.detach().clone() for p in actor.parameters()]
     agent.low_updater.step(agent.low_buffer.sample())  # update 1: critic only
     after = [p.detach().clone() for p in actor.parameters()]
-    assert any(not torch.equal(a, b) for a, b in zip(before, mid))
-    assert all(torch.equal(a, b) for a, b in zip(mid, after))
+    assert any(not torch.equal(a, b) for a, b in zip(before, mid, strict=False))
+    assert all(torch.equal(a, b) for a, b in zip(mid, after, strict=False))
 
 
 def test_segments_reach_the_high_buffer_and_get_corrected():
@@ -119,7 +119,7 @@ def test_state_dict_round_trip():
     agent.update(low_updates=2, high_updates=2)
     other = small_agent()
     other.load_state_dict(agent.state_dict())
-    for a, b in zip(agent.low_actor.parameters(), other.low_actor.parameters()):
+    for a, b in zip(agent.low_actor.parameters(), other.low_actor.parameters(), strict=False):
         assert torch.equal(a, b)
     assert len(other.low_buffer) == len(agent.low_buffer)
     assert other.low_updater.num_updates == agent.low_updater.num_updates

@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from recipes_util import RECIPES, load_recipe
 
 recipe = load_recipe("hiro_point")
@@ -62,7 +61,7 @@ def test_resume_continues_frames_and_metrics(tmp_path):
     after = rows(out / "metrics.csv")
     assert summary["frames"] == 1600
     # The rows before the resume are kept as they were (new columns may appear, empty there).
-    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first)] == first
+    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
     assert [float(r["frames"]) for r in after] == [800.0, 1600.0]
 
 
