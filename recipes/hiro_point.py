@@ -47,8 +47,11 @@ class Config:
     logger: str = "csv"  # or tensorboard / wandb (TorchRL loggers)
     # task
     maze: Literal["open", "u"] = "open"
-    max_steps: int = 50
-    eval_target: tuple[float, float] = (8.0, 8.0)
+    # None picks the maze's own (see TASKS): episode length, evaluation target, training box
+    max_steps: int | None = None
+    eval_target: tuple[float, float] | None = None
+    target_low: tuple[float, float] | None = None
+    target_high: tuple[float, float] | None = None
     # budget
     total_frames: int = 24_000
     num_envs: int = 8
@@ -72,6 +75,15 @@ class Config:
     high_reward_scale: float = 0.1
     correction: bool = True
 
+
+# Open arena: a far corner. U-maze: HIRO's AntMaze at half scale (cells of 4 instead of 8),
+# trained on targets over the whole maze and evaluated at the end of the corridor.
+TASKS = {
+    "open": dict(max_steps=50, eval_target=(8.0, 8.0), target_low=(-10.0, -10.0),
+                 target_high=(10.0, 10.0)),
+    "u": dict(max_steps=100, eval_target=(0.0, 8.0), target_low=(-2.0, -2.0),
+              target_high=(10.0, 10.0)),
+}
 
 PRESETS = {
     "default": {},
@@ -97,9 +109,16 @@ def parse_config(argv: list[str]) -> Config:
     return tyro.cli(Config, default=base, args=argv)
 
 
+def with_task_defaults(cfg: Config) -> Config:
+    """Fill the task settings left at None from the maze's TASKS entry."""
+    task = {k: v for k, v in TASKS[cfg.maze].items() if getattr(cfg, k) is None}
+    return dataclasses.replace(cfg, **task)
+
+
 def make_env(cfg: Config, num_envs: int, target=None) -> PointNavEnv:
     return PointNavEnv(batch_size=[num_envs], maze=None if cfg.maze == "open" else cfg.maze,
-                       max_steps=cfg.max_steps, target=target)
+                       max_steps=cfg.max_steps, target=target, target_low=cfg.target_low,
+                       target_high=cfg.target_high)
 
 
 def evaluate(agent, cfg: Config) -> tuple[dict[str, float], torch.Tensor]:
@@ -118,6 +137,7 @@ def evaluate(agent, cfg: Config) -> tuple[dict[str, float], torch.Tensor]:
 
 
 def main(cfg: Config) -> dict:
+    cfg = with_task_defaults(cfg)
     out = run_dir("hiro_point", cfg.out)
     torch.manual_seed(cfg.seed)
     gb = cfg.goal_bound

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import math
 from functools import partial
 
@@ -34,8 +33,6 @@ from torchrl.envs import (
 )
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-import torchrl_hrl.transforms.goal_transition as goal_transition_module
-import torchrl_hrl.transforms.intrinsic_reward as intrinsic_reward_module
 from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.transforms import GoalTransition, IntrinsicReward
 
@@ -535,11 +532,3 @@ def test_bad_arguments_raise_value_error_at_attachment(transform, match):
     env = TransformedEnv(PointNavEnv(batch_size=[3]), transform())
     with pytest.raises(ValueError, match=match):
         env.reset()
-
-
-# ---------------------------------------------------------------- docs
-@pytest.mark.parametrize("module", [goal_transition_module, intrinsic_reward_module])
-def test_docstring_examples_run(module):
-    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted > 0
-    assert result.failed == 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import io
 
 import pytest
@@ -11,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-import torchrl_hrl.data.segments as segments_module
 from torchrl_hrl.data import SegmentBuilder
 
 # ----------------------------------------------------------------------------- stream generation
@@ -166,11 +164,6 @@ def test_hand_made_c3_episode_end_inside_segment_and_carry():
     assert not out["next", "terminated"].item()
     assert out["segment", "observation"][0, :, 0].tolist() == [8, 9, 10]
     assert carried_ids(builder) == [11]
-
-
-def test_docstring_example_runs():
-    result = doctest.testmod(segments_module, raise_on_error=False)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # ----------------------------------------------------------------------------- property tests

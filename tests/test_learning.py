@@ -1,0 +1,69 @@
+"""Learning tests on the point task: each asserts a success rate that an untrained agent misses."""
+
+from __future__ import annotations
+
+import torch
+from recipes_util import load_recipe
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import AdditiveGaussianModule
+
+from torchrl_hrl.envs import PointNavEnv
+from torchrl_hrl.hiro import make_hiro
+from torchrl_hrl.modules import GoalRefresh
+
+C, BOUND = 10, 3.0
+
+
+class UniformGoal(nn.Module):
+    """A stand-in high level: a uniform random relative goal in the box."""
+
+    def forward(self, observation):
+        return (2 * torch.rand(*observation.shape[:-1], 2) - 1) * BOUND
+
+
+def subgoal_success(agent, n=64, tol=0.5) -> float:
+    """Fraction of random nearby subgoals (|g| <= BOUND per axis) the deterministic low level
+    reaches within tol after c steps from random starts."""
+    env = agent.wrap_env(PointNavEnv(batch_size=[n], start_noise=4.0))
+    env.set_seed(123)
+    policy = TensorDictSequential(GoalRefresh(TensorDictModule(UniformGoal(), ["observation"], ["goal"]), C),
+                                  agent.low_actor)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td = env.rollout(C, policy, break_when_any_done=False)
+    aimed = td["observation"][:, 0] + td["goal"][:, 0]
+    return ((td["next", "observation"][:, -1] - aimed).norm(dim=-1) < tol).float().mean().item()
+
+
+def test_low_level_alone_learns_to_reach_nearby_subgoals():
+    torch.manual_seed(0)
+    agent = make_hiro(PointNavEnv(batch_size=[8], start_noise=4.0), goal_dims=[0, 1],
+                      goal_low=[-BOUND, -BOUND], goal_high=[BOUND, BOUND], c=C, num_cells=(64, 64),
+                      actor_lr=1e-3, batch_size=128, low_sigma=0.2)
+    before = subgoal_success(agent)
+    explore = TensorDictSequential(
+        GoalRefresh(TensorDictModule(UniformGoal(), ["observation"], ["goal"]), C), agent.low_actor,
+        AdditiveGaussianModule(spec=agent.action_spec, sigma_init=0.2, sigma_end=0.2))
+    agent.env.set_seed(0)
+    collector = Collector(agent.env, explore, frames_per_batch=400, total_frames=6_000,
+                          auto_register_policy_transforms=False)
+    for batch in collector:
+        agent.extend(batch)
+        agent.update(low_updates=100, high_updates=0)
+    collector.shutdown()
+    after = subgoal_success(agent)
+    assert before < 0.2, before
+    assert after >= 0.9, (before, after)
+
+
+def test_hiro_reaches_the_far_target():
+    """Full HIRO, default preset (24k frames, about a minute on 2 cores): success >= 0.8 over
+    20 deterministic evaluation episodes at the far target (8, 8)."""
+    recipe = load_recipe("hiro_point")
+    cfg = recipe.parse_config(["--out", "/tmp/pytest-hiro-point-default", "--seed", "0"])
+    assert cfg.eval_episodes >= 20
+    summary = recipe.main(cfg)
+    assert summary["frames"] <= 24_000
+    assert summary["eval/success"] >= 0.8, summary
