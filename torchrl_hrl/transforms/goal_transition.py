@@ -149,6 +149,24 @@ class _GoalConditionedTransform(Transform):
     ) -> TensorDictBase:
         return self._reset(tensordict, tensordict_reset)
 
+    # Subclasses define ``_value(s, g, s')``: what they write under ``self.out_keys[0]``.
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        parts = self._read(tensordict, next_tensordict)
+        if parts is not None:
+            next_tensordict.set(self.out_keys[0], self._value(*parts))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes ``("next", out_key)`` on a batch of transitions (e.g. a replay-buffer sample).
+
+        Reads ``observation_key``, ``goal_key`` and ``("next", observation_key)``.
+        """
+        parts = self._read(tensordict, self._next_of(tensordict))
+        if parts is not None:
+            tensordict.set(unravel_key(("next", self.out_keys[0])), self._value(*parts))
+        return tensordict
+
 
 class GoalTransition(_GoalConditionedTransform):
     """HIRO's fixed goal transition between two high-level decisions.
@@ -330,28 +348,8 @@ class GoalTransition(_GoalConditionedTransform):
         tensordict_reset.set(self.goal_key, goal)
         return tensordict_reset
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        parts = self._read(tensordict, next_tensordict)
-        if parts is None:
-            return next_tensordict
-        obs, goal, next_obs = parts
-        next_tensordict.set(self.goal_key, self.transition(obs, goal, next_obs).to(goal.dtype))
-        return next_tensordict
-
-    # ---------------------------------------------------------------- offline
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes ``("next", goal_key) = s + g - s'`` on a batch of transitions (e.g. a replay-buffer sample).
-
-        Reads ``observation_key``, ``goal_key`` and ``("next", observation_key)``.
-        """
-        parts = self._read(tensordict, self._next_of(tensordict))
-        if parts is None:
-            return tensordict
-        obs, goal, next_obs = parts
-        tensordict.set(
-            unravel_key(("next", self.goal_key)), self.transition(obs, goal, next_obs).to(goal.dtype)
-        )
-        return tensordict
+    def _value(self, obs: torch.Tensor, goal: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        return self.transition(obs, goal, next_obs).to(goal.dtype)
 
     def __repr__(self) -> str:
         return (

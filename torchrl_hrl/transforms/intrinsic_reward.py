@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 
 from torchrl_hrl._checks import check_key
@@ -186,24 +186,8 @@ class IntrinsicReward(_GoalConditionedTransform):
         tensordict_reset.set(self.out_key, zero)
         return tensordict_reset
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        parts = self._read(tensordict, next_tensordict)
-        if parts is None:
-            return next_tensordict
-        next_tensordict.set(self.out_key, self.reward(*parts))
-        return next_tensordict
-
-    # ---------------------------------------------------------------- offline
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes ``("next", out_key)`` on a batch of transitions (e.g. a replay-buffer sample).
-
-        Reads ``observation_key``, ``goal_key`` and ``("next", observation_key)``.
-        """
-        parts = self._read(tensordict, self._next_of(tensordict))
-        if parts is None:
-            return tensordict
-        tensordict.set(unravel_key(("next", self.out_key)), self.reward(*parts))
-        return tensordict
+    def _value(self, obs: torch.Tensor, goal: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        return self.reward(obs, goal, next_obs)
 
     def __repr__(self) -> str:
         return (
