@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -21,20 +20,11 @@ import torch
 import tyro
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm import tqdm
 
 from torchrl_hrl.envs import PointNavEnv
-from torchrl_hrl.experiment import (
-    MetricsWriter,
-    load_checkpoint,
-    rng_state,
-    run_dir,
-    save_checkpoint,
-    set_rng_state,
-    write_config,
-    write_json,
-)
+from torchrl_hrl.experiment import MetricsWriter, run_dir, write_config, write_json
 from torchrl_hrl.hiro import make_hiro
+from torchrl_hrl.hiro_training import LoopState, resume, train
 from torchrl_hrl.plotting import plot_curves, plot_topdown
 
 
@@ -148,60 +138,34 @@ def main(cfg: Config) -> dict:
         buffer_size=cfg.buffer_size, low_sigma=cfg.low_noise, high_sigma=cfg.high_noise * gb,
         high_reward_scale=cfg.high_reward_scale, correction=cfg.correction,
     )
-    frames, wall_before, ckpt_path = 0, 0.0, out / "checkpoint.pt"
-    if cfg.resume:
-        state = load_checkpoint(ckpt_path)
-        agent.load_state_dict(state["agent"])
-        set_rng_state(state["rng"])
-        frames, wall_before = int(state["frames"]), float(state["wall_seconds"])
-        agent.segments.reset()  # the collector starts fresh episodes
+    ckpt = out / "checkpoint.pt"
+    state = resume(agent, ckpt) if cfg.resume else LoopState()
     write_config(out, cfg)
     log = MetricsWriter(out, logger=cfg.logger, exp_name="hiro_point",
-                        resume_frames=frames if cfg.resume else None)
-    agent.env.set_seed(cfg.seed + frames)
+                        resume_frames=state.frames if cfg.resume else None)
+    agent.env.set_seed(cfg.seed + state.frames)
     collector = Collector(agent.env, agent.policy, frames_per_batch=cfg.frames_per_batch,
-                          total_frames=max(cfg.total_frames - frames, 1),
+                          total_frames=max(cfg.total_frames - state.frames, 1),
                           auto_register_policy_transforms=False)
-    start, eval_metrics, last_traj = time.time(), {}, None
-    bar = tqdm(total=cfg.total_frames, initial=frames, unit="f", desc="hiro_point")
-    for batch in collector:
-        if frames >= cfg.total_frames:
-            break
-        frames += batch.numel()
-        added = agent.extend(batch)
-        train = {}
-        if frames >= cfg.warmup_frames:
-            train = agent.update(low_updates=round(batch.numel() * cfg.low_updates_per_frame),
-                                 high_updates=round(added * cfg.high_updates_per_segment))
-        collector.update_policy_weights_()
-        elapsed = wall_before + time.time() - start
-        if frames // cfg.eval_every > (frames - batch.numel()) // cfg.eval_every or frames >= cfg.total_frames:
-            eval_metrics, last_traj = evaluate(agent, cfg)
-            log.log({**train, **eval_metrics, "time/wall_seconds": elapsed,
-                     "time/frames_per_second": frames / max(elapsed, 1e-9)}, frames)
-        if frames // cfg.checkpoint_every > (frames - batch.numel()) // cfg.checkpoint_every:
-            save_checkpoint(ckpt_path, {"agent": agent.state_dict(), "rng": rng_state(),
-                                        "frames": frames, "wall_seconds": elapsed})
-        bar.update(batch.numel())
-        bar.set_postfix(fps=f"{frames / max(elapsed, 1e-9):.0f}",
-                        success=f"{eval_metrics.get('eval/success', float('nan')):.2f}")
-    bar.close()
+    state = train(agent, collector, lambda: evaluate(agent, cfg), log, state,
+                  total_frames=cfg.total_frames, warmup_frames=cfg.warmup_frames,
+                  low_updates_per_frame=cfg.low_updates_per_frame,
+                  high_updates_per_segment=cfg.high_updates_per_segment, eval_every=cfg.eval_every,
+                  checkpoint_every=cfg.checkpoint_every, checkpoint_path=ckpt, desc="hiro_point")
     collector.shutdown()
-    wall = wall_before + time.time() - start
-    save_checkpoint(ckpt_path, {"agent": agent.state_dict(), "rng": rng_state(), "frames": frames,
-                                "wall_seconds": wall})
+
     plot_curves(out / "learning_curve.png", {"HIRO": log.series("eval/success")},
                 ylabel="evaluation success", title=f"HIRO, point task ({cfg.maze}), seed {cfg.seed}")
-    if last_traj is not None:
-        refreshed = last_traj["goal_refreshed"].squeeze(-1)
-        env = make_env(cfg, 1)
+    if state.last_eval is not None:
+        ep, env = state.last_eval, make_env(cfg, 1)
         plot_topdown(out / "trajectory.png",
-                     positions=torch.cat([last_traj["observation"][:1], last_traj["next", "observation"]]),
-                     subgoals=(last_traj["observation"] + last_traj["goal"])[refreshed],
+                     positions=torch.cat([ep["observation"][:1], ep["next", "observation"]]),
+                     subgoals=(ep["observation"] + ep["goal"])[ep["goal_refreshed"].squeeze(-1)],
                      target=cfg.eval_target, walls=env.walls, success_radius=env.success_radius,
                      title="deterministic evaluation episode")
-    summary = {**eval_metrics, "frames": frames, "wall_seconds": wall,
-               "frames_per_second": frames / max(wall, 1e-9), "seed": cfg.seed, "preset": cfg.preset}
+    summary = {**state.eval_metrics, "frames": state.frames, "wall_seconds": state.wall_seconds,
+               "frames_per_second": state.frames / max(state.wall_seconds, 1e-9), "seed": cfg.seed,
+               "preset": cfg.preset}
     write_json(out / "summary.json", summary)
     print(f"summary: {summary}\nwritten to {out}")
     return summary

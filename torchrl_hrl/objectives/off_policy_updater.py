@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_hrl._checks import check_positive_int
@@ -31,6 +31,7 @@ class OffPolicyUpdater:
         gamma: discount, set through ``loss.make_value_estimator``.
         tau: SoftUpdate's rate for the target networks.
         policy_delay: actor and target updates every this many critic updates (TD3: 2).
+        compile: ``torch.compile`` the update step (the first calls are slow while it compiles).
         name: used in error messages (for example ``"low"``).
 
     Examples:
@@ -60,6 +61,7 @@ class OffPolicyUpdater:
         gamma: float = 0.99,
         tau: float = 0.005,
         policy_delay: int = 2,
+        compile: bool = False,
         name: str = "",
     ):
         if not hasattr(loss, "actor_network_params"):
@@ -80,28 +82,54 @@ class OffPolicyUpdater:
         self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr)
         self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr)
         self.num_updates = 0
+        # torch.compile of the whole step (forward, backward, optimiser), as TorchRL's own
+        # example scripts do; the finiteness check and target update stay outside the graph.
+        self.compiled = bool(compile)
+        self._full = torch.compile(self._full_step) if compile else self._full_step
+        self._critic = torch.compile(self._critic_step) if compile else self._critic_step
 
-    def step(self, batch: TensorDictBase) -> TensorDictBase:
-        """One update on ``batch``; returns the detached losses."""
+    def _losses(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
         out = self.loss(batch)
         critic_loss = sum(v for k, v in out.items() if k.startswith("loss_") and k != "loss_actor")
-        update_actor = self.num_updates % self.policy_delay == 0
-        total = critic_loss + out["loss_actor"] if update_actor else critic_loss
-        if not math.isfinite(total.item()):
-            raise FloatingPointError(
-                f"{self.name or 'loss'}: non-finite loss {total.item()} at update {self.num_updates}: "
-                + ", ".join(f"{k}={v.item():.4g}" for k, v in out.items() if k.startswith("loss_"))
-            )
+        return out, critic_loss
+
+    def _critic_step(self, batch: TensorDictBase) -> TensorDictBase:
+        out, critic_loss = self._losses(batch)
         self.critic_optim.zero_grad(set_to_none=True)
-        if update_actor:
-            self.actor_optim.zero_grad(set_to_none=True)
-        total.backward()
+        critic_loss.backward()
         self.critic_optim.step()
+        return out.select(*self._loss_keys(out)).detach()
+
+    def _full_step(self, batch: TensorDictBase) -> TensorDictBase:
+        out, critic_loss = self._losses(batch)
+        self.critic_optim.zero_grad(set_to_none=True)
+        self.actor_optim.zero_grad(set_to_none=True)
+        (critic_loss + out["loss_actor"]).backward()
+        self.critic_optim.step()
+        self.actor_optim.step()
+        return out.select(*self._loss_keys(out)).detach()
+
+    @staticmethod
+    def _loss_keys(out: TensorDictBase) -> list[str]:
+        return [k for k in out.keys() if k.startswith("loss_")]
+
+    def step(self, batch: TensorDictBase) -> TensorDictBase:
+        """One update on ``batch``; returns the detached losses.
+
+        Raises FloatingPointError naming the update when a loss is not finite.
+        """
+        update_actor = self.num_updates % self.policy_delay == 0
+        out = (self._full if update_actor else self._critic)(batch)
+        values = {k: v.item() for k, v in out.items()}
+        if not all(math.isfinite(v) for v in values.values()):
+            raise FloatingPointError(
+                f"{self.name or 'loss'}: non-finite loss at update {self.num_updates}: "
+                + ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+            )
         if update_actor:
-            self.actor_optim.step()
             self.target_updater.step()
         self.num_updates += 1
-        return TensorDict({k: v.detach() for k, v in out.items() if k.startswith("loss_")}, batch_size=[])
+        return out
 
     def state_dict(self) -> dict:
         return {
