@@ -12,6 +12,7 @@ into high-level transitions, and one OffPolicyUpdater (TD3Loss by default) per l
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import torch
@@ -41,6 +42,22 @@ def td3_loss_factory(policy_noise: float = 0.2, noise_clip: float = 0.5) -> Loss
                        noise_clip=noise_clip, loss_function="smooth_l1")
 
     return build
+
+
+def hiro_transforms(goal_dims: Sequence[int], *, intrinsic_scale: float = 1.0,
+                    observation_key: NestedKey = "observation", goal_key: NestedKey = "goal") -> Compose:
+    """The env side of HIRO: StepCounter, GoalTransition and IntrinsicReward.
+
+    A top-level function so that ``functools.partial`` of it pickles: multi-process and Ray
+    collectors build their envs in the workers.
+    """
+    return Compose(
+        StepCounter(),
+        # No goal_spec: the transitioned goal s + g - s' may leave the goal box.
+        GoalTransition(goal_dims, observation_key=observation_key, goal_key=goal_key),
+        IntrinsicReward(goal_dims, scale=intrinsic_scale, observation_key=observation_key,
+                        goal_key=goal_key),
+    )
 
 
 def _set_keys(loss: LossModule, **keys) -> None:
@@ -156,6 +173,7 @@ def make_hiro(
     correction: bool = True,
     low_loss: LossFactory | None = None,
     high_loss: LossFactory | None = None,
+    compile: bool = False,
     observation_key: NestedKey = "observation",
     goal_key: NestedKey = "goal",
     action_key: NestedKey = "action",
@@ -182,6 +200,7 @@ def make_hiro(
         low_loss / high_loss: factories ``(actor, critic, action_spec) -> LossModule``;
             default :func:`td3_loss_factory`. Any TorchRL actor-critic loss whose inputs match works,
             for example ``lambda a, q, spec: DDPGLoss(a, q)``.
+        compile: ``torch.compile`` both levels' update steps.
 
     Examples:
         >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -222,15 +241,8 @@ def make_hiro(
     act_dim = act_low.shape[-1]
     goal_dim = len(goal_dims)
 
-    def make_transforms():
-        return Compose(
-            StepCounter(),
-            # No goal_spec: the transitioned goal s + g - s' may leave the goal box.
-            GoalTransition(goal_dims, observation_key=observation_key, goal_key=goal_key),
-            IntrinsicReward(goal_dims, scale=intrinsic_scale, observation_key=observation_key,
-                            goal_key=goal_key),
-        )
-
+    make_transforms = functools.partial(hiro_transforms, goal_dims, intrinsic_scale=intrinsic_scale,
+                                        observation_key=observation_key, goal_key=goal_key)
     train_env = TransformedEnv(env, make_transforms())
 
     low_in = len(low_observation_dims) if low_observation_dims is not None else obs_dim
@@ -247,7 +259,7 @@ def make_hiro(
     high_loss_module = (high_loss or td3_loss_factory())(high_actor, high_critic, goal_spec)
     _set_keys(high_loss_module, action=goal_key)
     updater_kwargs = dict(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau,
-                          policy_delay=policy_delay)
+                          policy_delay=policy_delay, compile=compile)
 
     low_sigma_t = torch.as_tensor(low_sigma, dtype=torch.float32).expand(act_dim).clone()
     policy = TensorDictSequential(
@@ -289,4 +301,4 @@ def make_hiro(
     )
 
 
-__all__ = ["HIRO", "make_hiro", "td3_loss_factory"]
+__all__ = ["HIRO", "hiro_transforms", "make_hiro", "td3_loss_factory"]
