@@ -37,9 +37,13 @@ def plot_curves(path: Path, curves: Mapping[str, tuple[Sequence[float], Sequence
 
 def plot_topdown(path: Path, *, positions: torch.Tensor, subgoals: torch.Tensor | None = None,
                  target: Sequence[float] | None = None, walls: torch.Tensor | None = None,
-                 success_radius: float | None = None, title: str = "") -> None:
+                 success_radius: float | None = None, title: str = "",
+                 regions: Mapping[str, tuple[Sequence, str]] | None = None) -> None:
     """Top-down view: walls ``[W, 4]`` (x_lo, y_lo, x_hi, y_hi), the path ``[T, 2]``,
-    the absolute subgoals ``s_t + g_t`` ``[K, 2]`` the high level set, and the target."""
+    the absolute subgoals ``s_t + g_t`` ``[K, 2]`` the high level set, and the target.
+
+    ``regions`` adds labelled rectangles drawn over the walls: ``{label: (rects [R, 4], color)}``
+    with rects as (x_lo, y_lo, x_hi, y_hi) (e.g. a chasm, movable blocks, apples)."""
     plt = _pyplot()
     from matplotlib.patches import Circle, Rectangle
 
@@ -47,6 +51,10 @@ def plot_topdown(path: Path, *, positions: torch.Tensor, subgoals: torch.Tensor 
     if walls is not None:
         for x0, y0, x1, y1 in walls.tolist():
             ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.6"))
+    for label, (rects, color) in (regions or {}).items():
+        for k, (x0, y0, x1, y1) in enumerate(torch.as_tensor(rects, dtype=torch.float32).tolist()):
+            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=color, alpha=0.75,
+                                   label=label if k == 0 else None))
     pos = positions.detach().cpu()
     ax.plot(pos[:, 0], pos[:, 1], "-", color="tab:blue", lw=1.5, label="path")
     ax.plot(pos[0, 0], pos[0, 1], "o", color="tab:blue", label="start")
