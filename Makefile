@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 train: $(STAMP)
-	$(PY) recipes/hiro_point.py $(ARGS)
+	$(PY) recipes/hiro_ant.py $(ARGS)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

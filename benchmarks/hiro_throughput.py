@@ -1,0 +1,108 @@
+"""HIRO's training throughput on an Ant task against the bound made of its parts.
+
+    python benchmarks/hiro_throughput.py [--env AntMaze] [--frames 3000] [--compile]
+
+In one process, on the same env and agent (HIRO's paper settings):
+  * the parts, each timed on its own: one env step (with HIRO's transforms), one policy
+    forward, one low-level update (sample + TD3 step; one per frame), one high-level update
+    with the goal correction (sample + correction + TD3 step; one per c frames);
+  * the bound: frames/s if a frame cost exactly the sum of its parts;
+  * the recipe's loop (hiro_training.train) on the same agent, frames/s;
+  * the ratio loop / bound (the target is >= 0.85).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_hrl.experiment import MetricsWriter
+from torchrl_hrl.hiro_training import LoopState, train
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def load_recipe():
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("hiro_ant_recipe", ROOT / "recipes" / "hiro_ant.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def per_call(fn, n: int, warmup: int = 5) -> float:
+    for _ in range(warmup):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="AntMaze")
+    p.add_argument("--frames", type=int, default=3000, help="frames of the timed training loop")
+    p.add_argument("--compile", action="store_true")
+    a = p.parse_args()
+    recipe = load_recipe()
+    cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else [])])
+    torch.manual_seed(0)
+    info = recipe.task(cfg)
+    agent = recipe.build_agent(cfg, info)
+
+    # Fill both buffers with real frames so every part runs on real data.
+    env = agent.env
+    with torch.no_grad():
+        frames = env.rollout(2_000, agent.policy, break_when_any_done=False)
+    agent.extend(frames)
+
+    td = env.reset()
+    with torch.no_grad():
+        td = agent.policy(td)
+
+    def env_step():
+        nonlocal td
+        _, td = env.step_and_maybe_reset(td)
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        t_policy = per_call(lambda: agent.policy(td), 300)
+    t_env = per_call(env_step, 300)
+    n_up = 100
+    t_low = per_call(lambda: agent.low_updater.step(agent.low_buffer.sample()), n_up, warmup=20)
+    t_high = per_call(lambda: agent.high_updater.step(agent.high_buffer.sample()), n_up, warmup=20)
+    t_corr = per_call(lambda: agent.high_buffer.sample(), n_up)
+    per_frame = t_env + t_policy + t_low * cfg.low_updates_per_frame + t_high / cfg.c
+    bound = 1.0 / per_frame
+
+    with tempfile.TemporaryDirectory() as tmp:
+        collector = recipe.make_collector(cfg, agent, a.frames)
+        state = LoopState()
+        t0 = time.perf_counter()
+        train(agent, collector, lambda: ({}, None), MetricsWriter(Path(tmp)), state,
+              total_frames=a.frames, warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
+              high_updates_per_segment=cfg.high_updates_per_segment, eval_every=10**12,
+              checkpoint_every=10**12, checkpoint_path=Path(tmp) / "ckpt.pt", desc="loop")
+        loop_fps = a.frames / (time.perf_counter() - t0)
+        collector.shutdown()
+
+    print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
+    print(f"  env step            {t_env * 1e3:7.2f} ms")
+    print(f"  policy forward      {t_policy * 1e3:7.2f} ms")
+    print(f"  low update          {t_low * 1e3:7.2f} ms  (x {cfg.low_updates_per_frame:g} per frame)")
+    print(f"  high update         {t_high * 1e3:7.2f} ms  (of which sample + correction {t_corr * 1e3:.2f} ms; / c = {cfg.c})")
+    print(f"  bound               {bound:7.1f} frames/s")
+    print(f"  recipe loop         {loop_fps:7.1f} frames/s")
+    print(f"  ratio loop / bound  {loop_fps / bound:7.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""recipes/hiro_ant.py (the main job): smoke run of every task, resume, multi-process collection."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+from recipes_util import RECIPES, load_recipe
+
+recipe = load_recipe("hiro_ant")
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_smoke_preset_writes_everything(tmp_path):
+    """The CI smoke run of the main job, as a user runs it."""
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, str(RECIPES / "hiro_ant.py"), "--preset", "smoke", "--out", str(out)],
+                   check=True, timeout=300)
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
+                 "trajectory.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 1000 and summary["env"] == "AntMaze"
+    for target in ("16_0", "16_16", "0_16"):
+        assert 0.0 <= summary[f"eval/success_{target}"] <= 1.0
+    assert summary["eval/success"] == summary["eval/success_0_16"]
+
+
+@pytest.mark.parametrize("env", ["AntPush", "AntFall", "AntGather"])
+def test_smoke_other_tasks(tmp_path, env):
+    cfg = recipe.parse_config(["--preset", "smoke", "--env", env, "--out", str(tmp_path / env),
+                               "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "400",
+                               "--eval-episodes", "1"])
+    summary = recipe.main(cfg)
+    assert summary["frames"] == 400
+    assert ("eval/success" in summary) == (env != "AntGather")
+    assert (tmp_path / env / "trajectory.png").exists()
+
+
+def test_resume_continues_frames_and_metrics(tmp_path):
+    out = tmp_path / "run"
+    args = ["--preset", "smoke", "--out", str(out), "--eval-every", "300", "--checkpoint-every", "300",
+            "--warmup-frames", "200", "--eval-episodes", "1"]
+    recipe.main(recipe.parse_config([*args, "--total-frames", "300"]))
+    first = rows(out / "metrics.csv")
+    summary = recipe.main(recipe.parse_config([*args, "--total-frames", "600", "--resume"]))
+    after = rows(out / "metrics.csv")
+    assert summary["frames"] == 600
+    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
+    assert [float(r["frames"]) for r in after] == [300.0, 600.0]
+
+
+def test_multiprocess_collection(tmp_path):
+    """--workers 2 runs the same loop on TorchRL's multi-process collector."""
+    cfg = recipe.parse_config(["--preset", "smoke", "--workers", "2", "--out", str(tmp_path / "mp"),
+                               "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "400",
+                               "--eval-episodes", "1"])
+    summary = recipe.main(cfg)
+    assert summary["frames"] == 400
