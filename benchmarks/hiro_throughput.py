@@ -51,6 +51,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="AntMaze")
     p.add_argument("--frames", type=int, default=3000, help="frames of the timed training loop")
+    p.add_argument("--warmup-frames", type=int, default=500,
+                   help="untimed loop frames first (with --compile: until dynamo has compiled every variant)")
     p.add_argument("--compile", action="store_true")
     a = p.parse_args()
     recipe = load_recipe()
@@ -83,16 +85,21 @@ def main():
     per_frame = t_env + t_policy + t_low * cfg.low_updates_per_frame + t_high / cfg.c
     bound = 1.0 / per_frame
 
-    with tempfile.TemporaryDirectory() as tmp:
-        collector = recipe.make_collector(cfg, agent, a.frames)
-        state = LoopState()
+    def loop(frames: int, tmp: Path) -> float:
+        collector = recipe.make_collector(cfg, agent, frames)
         t0 = time.perf_counter()
-        train(agent, collector, lambda: ({}, None), MetricsWriter(Path(tmp)), state,
-              total_frames=a.frames, warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
+        train(agent, collector, lambda: ({}, None), MetricsWriter(tmp), LoopState(),
+              total_frames=frames, warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
               high_updates_per_segment=cfg.high_updates_per_segment, eval_every=10**12,
-              checkpoint_every=10**12, checkpoint_path=Path(tmp) / "ckpt.pt", desc="loop")
-        loop_fps = a.frames / (time.perf_counter() - t0)
+              checkpoint_every=10**12, checkpoint_path=tmp / "ckpt.pt", desc="loop")
+        fps = frames / (time.perf_counter() - t0)
         collector.shutdown()
+        return fps
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if a.warmup_frames:
+            loop(a.warmup_frames, Path(tmp))
+        loop_fps = loop(a.frames, Path(tmp))
 
     print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
     print(f"  env step            {t_env * 1e3:7.2f} ms")

@@ -82,31 +82,26 @@ class OffPolicyUpdater:
         self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr)
         self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr)
         self.num_updates = 0
-        # torch.compile of the whole step (forward, backward, optimiser), as TorchRL's own
-        # example scripts do; the finiteness check and target update stay outside the graph.
+        # torch.compile of the losses' forward and backward. The optimiser steps stay eager:
+        # compiled, they guard on each optimiser's identity, and two levels with an actor and
+        # a critic optimiser each recompile past dynamo's cache limit.
         self.compiled = bool(compile)
-        self._full = torch.compile(self._full_step) if compile else self._full_step
-        self._critic = torch.compile(self._critic_step) if compile else self._critic_step
+        self._full = torch.compile(self._full_backward) if compile else self._full_backward
+        self._critic = torch.compile(self._critic_backward) if compile else self._critic_backward
 
     def _losses(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
         out = self.loss(batch)
         critic_loss = sum(v for k, v in out.items() if k.startswith("loss_") and k != "loss_actor")
         return out, critic_loss
 
-    def _critic_step(self, batch: TensorDictBase) -> TensorDictBase:
+    def _critic_backward(self, batch: TensorDictBase) -> TensorDictBase:
         out, critic_loss = self._losses(batch)
-        self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_optim.step()
         return out.select(*self._loss_keys(out)).detach()
 
-    def _full_step(self, batch: TensorDictBase) -> TensorDictBase:
+    def _full_backward(self, batch: TensorDictBase) -> TensorDictBase:
         out, critic_loss = self._losses(batch)
-        self.critic_optim.zero_grad(set_to_none=True)
-        self.actor_optim.zero_grad(set_to_none=True)
         (critic_loss + out["loss_actor"]).backward()
-        self.critic_optim.step()
-        self.actor_optim.step()
         return out.select(*self._loss_keys(out)).detach()
 
     @staticmethod
@@ -119,7 +114,13 @@ class OffPolicyUpdater:
         Raises FloatingPointError naming the update when a loss is not finite.
         """
         update_actor = self.num_updates % self.policy_delay == 0
+        self.critic_optim.zero_grad(set_to_none=True)
+        if update_actor:
+            self.actor_optim.zero_grad(set_to_none=True)
         out = (self._full if update_actor else self._critic)(batch)
+        self.critic_optim.step()
+        if update_actor:
+            self.actor_optim.step()
         values = {k: v.item() for k, v in out.items()}
         if not all(math.isfinite(v) for v in values.values()):
             raise FloatingPointError(
