@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from recipes_util import load_recipe
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -66,4 +67,15 @@ def test_hiro_reaches_the_far_target():
     assert cfg.eval_episodes >= 20
     summary = recipe.main(cfg)
     assert summary["frames"] <= 24_000
+    assert summary["eval/success"] >= 0.8, summary
+
+
+@pytest.mark.slow
+def test_hiro_solves_the_u_maze():
+    """HIRO's AntMaze layout at half scale with the point (about 6 minutes on 2 idle cores; run
+    with `make test ARGS="-m slow"`). Seed 0 reached success 1.0 from 80k frames on."""
+    recipe = load_recipe("hiro_point")
+    cfg = recipe.parse_config(["--maze", "u", "--total-frames", "150000", "--eval-every", "10000",
+                               "--out", "/tmp/pytest-hiro-point-umaze", "--seed", "0"])
+    summary = recipe.main(cfg)
     assert summary["eval/success"] >= 0.8, summary
