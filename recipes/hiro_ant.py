@@ -134,6 +134,10 @@ def make_collector(cfg: Config, agent, remaining: int):
                                transforms=agent.make_transforms)
     common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=max(remaining, 1))
     if cfg.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError as err:
+            raise SystemExit("--ray needs Ray: pip install '.[ray]'") from err
         from torchrl.collectors.distributed import RayCollector
 
         return RayCollector([env_fn] * max(cfg.workers, 1), agent.policy, sync=True, **common)
