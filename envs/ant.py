@@ -322,7 +322,8 @@ class AntEnv(gym.Env):
         """Draw the task's random parts (goal, objects) with ``self.np_random``."""
 
     def _task_step(self) -> tuple[float, dict]:
-        raise NotImplementedError
+        """The task's reward and info after a step; the bare ant has no task (reward 0)."""
+        return 0.0, {}
 
     def _observation(self):
         return self.ant_observation()
