@@ -27,7 +27,7 @@ from torchrl.objectives import LossModule, TD3Loss
 from torchrl_hrl._checks import check_goal_dims, check_positive_int
 from torchrl_hrl.data import SegmentBuilder
 from torchrl_hrl.modules import GoalRefresh, make_goal_exploration
-from torchrl_hrl.modules.networks import make_actor, make_critic
+from torchrl_hrl.modules.networks import make_actor, make_critic, spec_bounds
 from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
 from torchrl_hrl.transforms import GoalTransition, IntrinsicReward, OffPolicyGoalCorrection
 
@@ -65,13 +65,6 @@ def _set_keys(loss: LossModule, **keys) -> None:
     # the actor's output key directly).
     accepted = loss._AcceptedKeys.__dataclass_fields__
     loss.set_keys(**{k: v for k, v in keys.items() if k in accepted})
-
-
-def _leaf_bounds(spec) -> tuple[torch.Tensor, torch.Tensor]:
-    low, high = spec.space.low, spec.space.high
-    while low.ndim > 1:
-        low, high = low[0], high[0]
-    return low, high
 
 
 def _feature_size(env: EnvBase, key: NestedKey) -> int:
@@ -236,7 +229,7 @@ def make_hiro(
                          f"{list(env.full_observation_spec.keys(True, True))}")
 
     goal_spec = Bounded(goal_low_t, goal_high_t, shape=(len(goal_dims),))
-    act_low, act_high = _leaf_bounds(env.full_action_spec[action_key])
+    act_low, act_high = spec_bounds(env.full_action_spec[action_key])
     action_spec = Bounded(act_low, act_high, shape=act_low.shape)
     act_dim = act_low.shape[-1]
     goal_dim = len(goal_dims)

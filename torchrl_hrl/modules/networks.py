@@ -63,7 +63,8 @@ class BoundedMLP(nn.Module):
         return out
 
 
-def _bounds(spec: Bounded) -> tuple[torch.Tensor, torch.Tensor]:
+def spec_bounds(spec: Bounded) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(low, high)`` of one element of a Bounded spec (env batch dims dropped)."""
     if not isinstance(spec, Bounded):
         raise TypeError(f"the output spec must be a Bounded spec, got {type(spec).__name__}")
     # Drop any env batch dims: the bounds of one element.
@@ -93,7 +94,7 @@ def make_actor(
         >>> td["action"].shape
         torch.Size([3, 2])
     """
-    low, high = _bounds(spec)
+    low, high = spec_bounds(spec)
     net = BoundedMLP(in_features, low.shape[-1], num_cells=num_cells, observation_dims=observation_dims, low=low, high=high)
     return TensorDictModule(net, in_keys=list(in_keys), out_keys=[out_key])
 
