@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDictBase
-from torchrl.objectives import LossModule, SoftUpdate
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 
 from torchrl_hrl._checks import check_positive_int
 
@@ -95,6 +95,12 @@ class OffPolicyUpdater:
         return out, critic_loss
 
     def _critic_backward(self, batch: TensorDictBase) -> TensorDictBase:
+        if isinstance(self.loss, TD3Loss):
+            # TD3Loss.forward computes the actor loss too; on critic-only steps (half of them
+            # with policy_delay 2) its public value_loss alone is the same critic loss.
+            loss_qvalue, _ = self.loss.value_loss(batch)
+            loss_qvalue.backward()
+            return TensorDict(loss_qvalue=loss_qvalue.detach())
         out, critic_loss = self._losses(batch)
         critic_loss.backward()
         return out.select(*self._loss_keys(out)).detach()
