@@ -64,3 +64,37 @@ def test_multiprocess_collection(tmp_path):
                                "--eval-episodes", "1"])
     summary = recipe.main(cfg)
     assert summary["frames"] == 400
+
+
+def _saturate_low_actor(agent) -> None:
+    """Make the low actor output its upper action bound everywhere."""
+    import torch
+
+    last = [m for m in agent.low_actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(10.0)
+
+
+@pytest.mark.parametrize("backend", ["workers", "ray"])
+def test_trained_weights_reach_the_workers(tmp_path, backend):
+    """After update_policy_weights_() the workers act with the trainer's weights, not their copy."""
+    extra = []
+    if backend == "ray":
+        ray = pytest.importorskip("ray")  # optional extra: pip install '.[ray]'
+        extra = ["--ray"]
+    cfg = recipe.parse_config(["--preset", "smoke", "--workers", "2", *extra, "--out", str(tmp_path)])
+    agent = recipe.build_agent(cfg, recipe.task(cfg))
+    collector = recipe.make_collector(cfg, agent, 400)
+    try:
+        batches = iter(collector)
+        before = next(batches)["action"].mean().item()
+        _saturate_low_actor(agent)
+        collector.update_policy_weights_()
+        after = next(batches)["action"].mean().item()
+    finally:
+        collector.shutdown()
+        if backend == "ray":
+            ray.shutdown()
+    high = agent.action_spec.space.high.mean().item()
+    assert abs(before) < 0.3 * high and after > 0.5 * high, (before, after, high)
