@@ -1,0 +1,98 @@
+"""recipes/goal_relabel.py: smoke run, same-seed determinism, resume, and relabeling's effect."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from recipes_util import RECIPES, load_recipe
+
+torch.set_num_threads(1)
+recipe = load_recipe("goal_relabel")
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def tiny(out, *extra):
+    """A 5x5 arena with 25-step episodes: 200 frames per collector batch."""
+    return recipe.parse_config(["--preset", "smoke", "--out", str(out), "--arena", "5", "--max-steps", "25",
+                                "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "200",
+                                "--eval-episodes", "10", *extra])
+
+
+def test_smoke_preset_writes_everything(tmp_path):
+    """The CI smoke run, as a user runs it."""
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, str(RECIPES / "goal_relabel.py"), "--preset", "smoke", "--out", str(out)],
+                   check=True, timeout=120)
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "success_vs_frames.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    for method in ("td3_her", "gcsl", "td3"):
+        assert summary[f"{method}/frames"] == 1200
+        assert 0.0 <= summary[f"eval/{method}_success"] <= 1.0
+        assert summary[f"{method}/wall_seconds"] > 0
+    assert summary["frames"] == 3 * 1200
+    header = rows(out / "metrics.csv")[0].keys()
+    assert {"eval/td3_her_success", "eval/gcsl_success", "eval/td3_success", "time/gcsl_wall_seconds",
+            "train/td3_her_loss_qvalue", "train/gcsl_loss_bc"} <= set(header)
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a = recipe.main(tiny(tmp_path / "a"))
+    b = recipe.main(tiny(tmp_path / "b"))
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
+    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    for m in ("td3_her", "gcsl", "td3"):
+        assert a[f"eval/{m}_final_distance"] == b[f"eval/{m}_final_distance"]
+    c = recipe.main(tiny(tmp_path / "c", "--seed", "1", "--methods", "gcsl"))
+    assert c["eval/gcsl_final_distance"] != a["eval/gcsl_final_distance"]
+
+
+def test_resume_skips_the_completed_methods(tmp_path):
+    out = tmp_path / "run"
+    first = recipe.main(tiny(out, "--methods", "gcsl"))
+    before = rows(out / "metrics.csv")
+    summary = recipe.main(tiny(out, "--methods", "gcsl", "td3", "--resume"))
+    after = rows(out / "metrics.csv")
+    assert summary["eval/gcsl_final_distance"] == first["eval/gcsl_final_distance"]
+    assert "eval/td3_success" in summary
+    gcsl_after = [{k: v for k, v in r.items() if v and "gcsl" in k} for r in after if r.get("eval/gcsl_success")]
+    gcsl_before = [{k: v for k, v in r.items() if v and "gcsl" in k} for r in before]
+    assert gcsl_after == gcsl_before
+    assert len(after) == len(before) + 2
+
+
+def test_bad_settings_are_rejected(tmp_path):
+    with pytest.raises(SystemExit, match="--preset must be one of"):
+        recipe.parse_config(["--preset", "huge"])
+    with pytest.raises(SystemExit, match="multiple of num_envs"):
+        recipe.main(tiny(tmp_path, "--total-frames", "900"))
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        recipe.main(tiny(tmp_path / "empty", "--resume"))
+
+
+def test_td3_with_her_learns_on_a_tiny_budget(tmp_path):
+    """TD3+HER, 4 000 frames on the 5x5 arena: deterministic success at the episode's last step
+    >= 0.5 (measured 1.0 with seed 0 at 4 000 frames, 0.02 at 2 000)."""
+    cfg = tiny(tmp_path, "--methods", "td3_her", "--total-frames", "4000", "--warmup-frames", "1000",
+               "--eval-every", "4000", "--eval-episodes", "50", "--num-cells", "64", "64", "--batch-size", "128")
+    assert recipe.main(cfg)["eval/td3_her_success"] >= 0.5
+
+
+@pytest.mark.slow
+def test_relabeling_beats_no_relabeling_on_the_default_task(tmp_path):
+    """The default task (10x10 arena, 50 steps, radius 0.5) at 9 600 frames: both relabeling
+    methods >= 0.8 while TD3 without relabeling stays <= 0.2 (measured 1.0 / 1.0 / 0.0, seed 0)."""
+    cfg = recipe.parse_config(["--out", str(tmp_path), "--total-frames", "9600"])
+    summary = recipe.main(cfg)
+    assert summary["eval/td3_her_success"] >= 0.8
+    assert summary["eval/gcsl_success"] >= 0.8
+    assert summary["eval/td3_success"] <= 0.2

@@ -1,0 +1,245 @@
+"""Goal-conditioned agents with and without hindsight relabeling, assembled for a goal task.
+
+Three methods over one goal-conditioned actor ``pi(observation, goal) -> action``:
+
+- ``"td3_her"``: TorchRL's TD3Loss on TorchRL's ``HERReplayBuffer`` (Andrychowicz et al.,
+  2017, https://arxiv.org/abs/1707.01495), goals relabeled at sample time;
+- ``"td3"``: the same TD3 on a plain replay buffer: the original goals only;
+- ``"gcsl"``: goal-conditioned supervised learning (Ghosh et al., 2019,
+  https://arxiv.org/abs/1912.06088): whole trajectories are stored, each sample is relabeled
+  with a state its trajectory reached later, and the actor behaviour-clones it
+  (:class:`~torchrl_hrl.objectives.gcsl.GCSLLoss`).
+
+The TD3 methods learn from the sparse :class:`GoalReachedReward` (0 within the success
+radius of the goal, -1 otherwise), which overwrites the env's reward when frames are stored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, LazyTensorStorage, ReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import TD3Loss
+
+from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl.data.hindsight_relabel import (
+    STRATEGIES,
+    GoalReachedReward,
+    HindsightRelabel,
+    flatten_trajectories,
+    make_her_replay_buffer,
+)
+from torchrl_hrl.modules.networks import make_actor, make_critic, spec_bounds
+from torchrl_hrl.objectives.gcsl import GCSLLoss
+from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
+
+__all__ = ["METHODS", "GoalRelabelAgent", "make_goal_relabel_agent"]
+
+#: The methods :func:`make_goal_relabel_agent` builds.
+METHODS = ("td3_her", "gcsl", "td3")
+
+
+class GoalRelabelAgent:
+    """One assembled method; build it with :func:`make_goal_relabel_agent`.
+
+    Attributes:
+        method: ``"td3_her"``, ``"td3"`` or ``"gcsl"``.
+        actor: the deterministic goal-conditioned actor (evaluate it under
+            ``ExplorationType.DETERMINISTIC``, or call it directly).
+        policy: the exploration policy (actor + additive Gaussian noise).
+        reward_fn: the sparse goal reward.
+        buffer: the replay buffer (for GCSL created at the first :meth:`extend`, one
+            trajectory per element).
+        updater: TD3's OffPolicyUpdater (``None`` for GCSL); ``loss`` / ``optimizer`` for GCSL.
+    """
+
+    def __init__(self, **parts):
+        self.__dict__.update(parts)
+
+    def _stored(self, frames: TensorDictBase) -> TensorDictBase:
+        frames = frames.detach().select(*self.keys, strict=True)
+        frames.set(("next", "reward"), self.reward_fn(frames))
+        return frames
+
+    def extend(self, frames: TensorDictBase) -> int:
+        """Store collector frames ``[*B, T]`` (whole or cut episodes); returns the frame count."""
+        if frames.batch_dims < 1:
+            raise ValueError("frames must have a time dimension: batch_size [*B, T]")
+        frames = self._stored(frames)
+        if self.method == "gcsl":
+            trajectories = frames.reshape(-1, frames.shape[-1])
+            if self.buffer is None:
+                capacity = max(1, self.buffer_size // trajectories.shape[-1])
+                self.buffer = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=self.batch_size,
+                                           transform=self.relabel)
+            self.buffer.extend(trajectories)
+        else:
+            self.buffer.extend(flatten_trajectories(frames))
+        return frames.numel()
+
+    def _gcsl_batch(self) -> TensorDictBase:
+        # A batch of relabeled trajectories [B, T], then one step of each: GCSL's sampling of
+        # (trajectory, t, h > t) with the goal s_h drawn by the "future" strategy.
+        trajectories = self.buffer.sample()
+        t = torch.randint(trajectories.shape[-1], (trajectories.shape[0],))
+        return trajectories[torch.arange(trajectories.shape[0]), t]
+
+    def update(self, num_updates: int) -> dict[str, float]:
+        """Run ``num_updates`` gradient steps (none until a batch is available); averaged losses."""
+        metrics: dict[str, list[float]] = {}
+        if self.buffer is None or len(self.buffer) == 0:
+            return {}
+        if self.method != "gcsl" and len(self.buffer) < self.batch_size:
+            return {}
+        for _ in range(num_updates):
+            if self.method == "gcsl":
+                self.optimizer.zero_grad(set_to_none=True)
+                out = self.loss(self._gcsl_batch())
+                out["loss_bc"].backward()
+                self.optimizer.step()
+                value = out["loss_bc"].item()
+                if value != value or abs(value) == float("inf"):
+                    raise FloatingPointError(f"gcsl: non-finite loss_bc={value} at update {self.num_updates}")
+                self.num_updates += 1
+                out = {"loss_bc": value}
+            else:
+                out = {k: v.item() for k, v in self.updater.step(self.buffer.sample()).items()}
+            for k, v in out.items():
+                metrics.setdefault(f"train/{k}", []).append(v)
+        return {k: sum(v) / len(v) for k, v in metrics.items()}
+
+    def state_dict(self) -> dict:
+        """Networks, optimisers and update counts (not the replay buffer)."""
+        if self.method == "gcsl":
+            return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
+                    "num_updates": self.num_updates}
+        return {"updater": self.updater.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.method == "gcsl":
+            self.loss.load_state_dict(state["loss"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.num_updates = int(state["num_updates"])
+        else:
+            self.updater.load_state_dict(state["updater"])
+
+
+def make_goal_relabel_agent(
+    env: EnvBase,
+    method: str = "td3_her",
+    *,
+    success_radius: float,
+    goal_key: NestedKey = "goal",
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+    strategy: str = "future",
+    her_ratio: float = 0.8,
+    num_cells: Sequence[int] = (256, 256),
+    gamma: float = 0.98,
+    tau: float = 0.005,
+    actor_lr: float = 1e-3,
+    critic_lr: float = 1e-3,
+    policy_delay: int = 2,
+    exploration_sigma: float = 0.2,
+    batch_size: int = 256,
+    buffer_size: int = 100_000,
+) -> GoalRelabelAgent:
+    """Assemble ``method`` on a goal env that emits ``observation_key`` and ``goal_key``.
+
+    The achieved goal of a transition is ``("next", observation_key)``; goal and observation
+    must have the same size (for a task whose goal is part of the state, select it first).
+
+    Args:
+        env: the env (its specs give the sizes and the action box).
+        method: ``"td3_her"``, ``"td3"`` or ``"gcsl"``.
+
+    Keyword Args:
+        success_radius: the goal counts as reached within this distance (the sparse reward).
+        goal_key / observation_key / action_key: the keys.
+        strategy: HER's goal strategy for ``"td3_her"`` (``"final"``, ``"future"``, ``"episode"``).
+            GCSL always relabels with ``"future"`` (states reached later).
+        her_ratio: fraction of each TD3+HER batch that is relabeled.
+        num_cells: hidden sizes of the actor and critic.
+        gamma, tau, actor_lr, critic_lr, policy_delay: TD3's settings (GCSL uses actor_lr).
+        exploration_sigma: std of the additive Gaussian action noise, fraction of the half-range.
+        batch_size: transitions per update.
+        buffer_size: frames kept.
+
+    Examples:
+        >>> from torchrl_hrl.envs import PointNavEnv
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> env = PointNavEnv(batch_size=[4], max_steps=10)
+        >>> agents = {m: make_goal_relabel_agent(env, m, success_radius=1.0, goal_key="target",
+        ...                                      num_cells=(16,), batch_size=8) for m in METHODS}
+        >>> frames = env.rollout(10, agents["td3_her"].policy, break_when_any_done=False)
+        >>> [agents[m].extend(frames) for m in METHODS]
+        [40, 40, 40]
+        >>> for m in METHODS:
+        ...     print(m, sorted(agents[m].update(2)))
+        td3_her ['train/loss_actor', 'train/loss_qvalue']
+        gcsl ['train/loss_bc']
+        td3 ['train/loss_actor', 'train/loss_qvalue']
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {list(STRATEGIES)}, got {strategy!r}")
+    goal_key = check_key(goal_key, "goal_key")
+    observation_key = check_key(observation_key, "observation_key")
+    action_key = check_key(action_key, "action_key")
+    check_positive_int(batch_size, "batch_size")
+    check_positive_int(buffer_size, "buffer_size")
+    if exploration_sigma < 0:
+        raise ValueError(f"exploration_sigma must be >= 0, got {exploration_sigma}")
+    obs_spec = env.full_observation_spec
+    for name, key in (("observation_key", observation_key), ("goal_key", goal_key)):
+        if key not in obs_spec.keys(True):
+            raise ValueError(f"{name} {key!r} is not in the env's observation spec {list(obs_spec.keys(True, True))}")
+    obs_dim = int(obs_spec[observation_key].shape[-1])
+    goal_dim = int(obs_spec[goal_key].shape[-1])
+    if obs_dim != goal_dim:
+        raise ValueError(f"the goal {goal_key!r} ({goal_dim} dims) must be a state like {observation_key!r} "
+                         f"({obs_dim} dims): the achieved goal is the next observation")
+    low, high = spec_bounds(env.full_action_spec[action_key])
+    action_spec = Bounded(low, high, shape=low.shape)
+    act_dim = int(low.shape[-1])
+
+    actor = make_actor([observation_key, goal_key], action_key, action_spec, obs_dim + goal_dim,
+                       num_cells=num_cells)
+    std = (exploration_sigma * (high - low) / 2).tolist()
+    policy = TensorDictSequential(
+        actor, AdditiveGaussianModule(spec=action_spec, sigma_init=1.0, sigma_end=1.0, std=std,
+                                      action_key=action_key))
+    reward_fn = GoalReachedReward(success_radius, goal_key=goal_key, achieved_goal_key=("next", observation_key))
+    keys = [observation_key, goal_key, action_key, ("next", observation_key), ("next", goal_key),
+            ("next", "done"), ("next", "terminated")]
+    parts = dict(method=method, actor=actor, policy=policy, reward_fn=reward_fn, keys=keys,
+                 batch_size=batch_size, buffer_size=buffer_size, action_spec=action_spec)
+    if method == "gcsl":
+        loss = GCSLLoss(actor, goal_key=goal_key)
+        loss.set_keys(action=action_key)
+        relabel = HindsightRelabel(strategy="future", goal_key=goal_key,
+                                   achieved_goal_key=("next", observation_key), reward_fn=reward_fn)
+        params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+        optimizer = torch.optim.Adam(params, lr=actor_lr)
+        return GoalRelabelAgent(**parts, buffer=None, relabel=relabel, loss=loss, optimizer=optimizer,
+                                updater=None, num_updates=0)
+    critic = make_critic([observation_key, goal_key, action_key], obs_dim + goal_dim + act_dim, num_cells=num_cells)
+    loss = TD3Loss(actor, critic, action_spec=action_spec)
+    loss.set_keys(action=action_key)
+    updater = OffPolicyUpdater(loss, actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau,
+                               policy_delay=policy_delay, name=method)
+    if method == "td3_her":
+        buffer = make_her_replay_buffer(reward_fn, capacity=buffer_size, batch_size=batch_size, strategy=strategy,
+                                        her_ratio=her_ratio, goal_key=goal_key,
+                                        achieved_goal_key=("next", observation_key))
+    else:
+        buffer = ReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
+    return GoalRelabelAgent(**parts, buffer=buffer, updater=updater, loss=loss)
