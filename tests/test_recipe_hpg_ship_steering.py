@@ -1,0 +1,83 @@
+"""recipes/hpg_ship_steering.py: smoke run, same-seed determinism, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+from recipes_util import RECIPES, load_recipe
+
+recipe = load_recipe("hpg_ship_steering")
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def tiny(out, **overrides):
+    args = ["--preset", "smoke", "--out", str(out), "--episodes", "60", "--window", "30", "--eval-episodes", "20",
+            "--flat-max-steps", "200", "--low-max-steps", "60", "--low-batch", "20", "--max-calls", "4"]
+    for k, v in overrides.items():
+        flag = f"--{k.replace('_', '-')}"
+        if isinstance(v, bool):
+            args += [flag] if v else [f"--no-{flag[2:]}"]
+        elif isinstance(v, tuple):
+            args += [flag, *map(str, v)]
+        else:
+            args += [flag, str(v)]
+    return recipe.parse_config(args)
+
+
+def test_smoke_preset_writes_everything(tmp_path):
+    """The CI smoke run, as a user runs it: both learners on both tasks."""
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, str(RECIPES / "hpg_ship_steering.py"), "--preset", "smoke", "--out", str(out)],
+                   check=True, timeout=170)
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve_gate.png",
+                 "learning_curve_region.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 4 * 200
+    for run in ("gate/flat", "gate/hierarchical", "region/flat", "region/hierarchical"):
+        assert 0.0 <= summary[f"{run}/eval_success"] <= 1.0
+        assert summary[f"{run}/episodes"] == 200
+    assert summary["wall_seconds"] > 0
+    header = rows(out / "metrics.csv")[0]
+    assert "train/gate/hierarchical/success" in header and "time/gate/flat/wall_seconds" in header
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a = recipe.main(tiny(tmp_path / "a", tasks=("gate",)))
+    b = recipe.main(tiny(tmp_path / "b", tasks=("gate",)))
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
+    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert a["gate/hierarchical/eval_success"] == b["gate/hierarchical/eval_success"]
+    recipe.main(tiny(tmp_path / "c", tasks=("gate",), seed=1))
+    assert strip(rows(tmp_path / "c" / "metrics.csv")) != strip(rows(tmp_path / "a" / "metrics.csv"))
+
+
+def test_resume_continues_the_same_run(tmp_path):
+    full = recipe.main(tiny(tmp_path / "full", tasks=("region",), learners=("hierarchical",)))
+    out = tmp_path / "run"
+    recipe.main(tiny(out, tasks=("region",), learners=("hierarchical",), episodes=30))
+    resumed = recipe.main(tiny(out, tasks=("region",), learners=("hierarchical",), resume=True))
+    train = lambda rs: [{k: v for k, v in r.items() if k.startswith("train/")} for r in rs]  # noqa: E731
+    assert train(rows(out / "metrics.csv")) == train(rows(tmp_path / "full" / "metrics.csv"))
+    assert resumed["frames"] == 60
+    assert resumed["region/hierarchical/eval_success"] == full["region/hierarchical/eval_success"]
+
+
+def test_resume_without_checkpoint_fails_clearly(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        recipe.main(tiny(tmp_path / "empty", resume=True))
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(SystemExit, match="--preset must be one of"):
+        recipe.parse_config(["--preset", "huge"])
+    with pytest.raises(SystemExit, match="multiple of --window"):
+        recipe.main(recipe.parse_config(["--preset", "smoke", "--episodes", "150", "--window", "100"]))
