@@ -1,0 +1,87 @@
+"""recipes/gasil_mujoco.py: smoke run, PPO -> demos -> GAIL, same-seed determinism, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from recipes_util import RECIPES, load_recipe
+
+recipe = load_recipe("gasil_mujoco")
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def tiny(out, **overrides):
+    args = ["--preset", "smoke", "--out", str(out), "--total-frames", "1024", "--frames-per-batch", "512",
+            "--num-envs", "2", "--max-episode-steps", "100", "--eval-every", "512", "--checkpoint-every", "512",
+            "--obs-norm-steps", "50", "--disc-updates", "2", "--epochs", "1"]
+    for k, v in overrides.items():
+        flag = f"--{k.replace('_', '-')}"
+        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    return recipe.parse_config(args)
+
+
+def test_smoke_preset_writes_everything(tmp_path):
+    """The CI smoke run (PPO + GASIL on delayed HalfCheetah), as a user runs it."""
+    out = tmp_path / "smoke"
+    subprocess.run([sys.executable, str(RECIPES / "gasil_mujoco.py"), "--preset", "smoke", "--out", str(out)],
+                   check=True, timeout=180)
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "demos.pt", "learning_curve.png"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 3072 and summary["method"] == "gasil"
+    assert summary["wall_seconds"] > 0 and "eval/return" in summary
+    cols = rows(out / "metrics.csv")[-1]
+    for name in ("train/d_loss", "train/imitation_reward", "train/buffer_best_return", "eval/return",
+                 "time/frames_per_second"):
+        assert name in cols, name
+
+
+def test_ppo_demos_then_gail(tmp_path):
+    ppo = recipe.main(tiny(tmp_path / "ppo", method="ppo", env="hopper"))
+    assert ppo["method"] == "ppo"
+    demos = torch.load(tmp_path / "ppo" / "demos.pt", weights_only=True)
+    assert demos["observation"].shape[0] == demos["action"].shape[0] > 0 and demos["env"] == "hopper"
+    gail = recipe.main(tiny(tmp_path / "gail", method="gail", env="hopper", demos=tmp_path / "ppo" / "demos.pt"))
+    assert gail["method"] == "gail" and gail["frames"] == 1024
+    last = rows(tmp_path / "gail" / "metrics.csv")[-1]
+    assert float(last["train/imitation_reward"]) > 0  # -log D_p
+    assert not (tmp_path / "gail" / "demos.pt").exists()
+    with pytest.raises(SystemExit, match="--demos"):
+        recipe.main(tiny(tmp_path / "nodemos", method="gail"))
+    with pytest.raises(SystemExit, match="recorded on"):
+        recipe.main(tiny(tmp_path / "wrongenv", method="gail", env="halfcheetah", demos=tmp_path / "ppo" / "demos.pt"))
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a = recipe.main(tiny(tmp_path / "a"))
+    b = recipe.main(tiny(tmp_path / "b"))
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
+    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert a["eval/return"] == b["eval/return"]
+    c = recipe.main(tiny(tmp_path / "c", seed=1))
+    assert c["eval/return"] != a["eval/return"]
+
+
+def test_resume_continues_frames_and_metrics(tmp_path):
+    out = tmp_path / "run"
+    recipe.main(tiny(out, total_frames=512))
+    first = rows(out / "metrics.csv")
+    summary = recipe.main(tiny(out, total_frames=1024, resume=True))
+    after = rows(out / "metrics.csv")
+    assert summary["frames"] == 1024
+    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
+    assert [float(r["frames"]) for r in after] == [512.0, 1024.0]
+
+
+def test_unknown_preset_is_rejected():
+    with pytest.raises(SystemExit, match="--preset must be one of"):
+        recipe.parse_config(["--preset", "huge"])

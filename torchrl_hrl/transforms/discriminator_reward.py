@@ -1,0 +1,275 @@
+"""A shaped reward from a discriminator: GAIL's, GASIL's ``r - alpha log D`` and IGASIL's logit.
+
+Ho and Ermon (2016), https://arxiv.org/abs/1606.03476; Guo, Oh, Singh, Lee (2018),
+https://arxiv.org/abs/1812.00950 (GASIL, reward shaping ``r^alpha = r - alpha log D``); Hao et al.,
+"Independent Generative Adversarial Self-Imitation Learning in Cooperative Multiagent Systems"
+(AAMAS 2019), https://arxiv.org/abs/1909.11468 (``r' = r + lambda (log D - log(1 - D))``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Transform
+
+from torchrl_hrl._checks import check_key
+
+__all__ = ["DiscriminatorReward", "imitation_reward", "REWARD_FORMS"]
+
+#: The imitation-reward forms, named by what ``D`` is the probability of.
+REWARD_FORMS = ("neg_log_policy_prob", "neg_log_one_minus_expert_prob", "log_expert_prob", "logit")
+
+
+def imitation_reward(expert_logit: torch.Tensor, form: str) -> torch.Tensor:
+    """The imitation reward of one form, from ``z = log D_e - log(1 - D_e)``, ``D_e = P(expert)``.
+
+    ``P(policy) = 1 - D_e = sigmoid(-z)``. Computed with ``softplus`` so that a saturated
+    discriminator gives a large finite reward rather than ``inf``:
+
+    ==================================  =====================================  ====================
+    form                                value                                  sign
+    ==================================  =====================================  ====================
+    ``"neg_log_policy_prob"``           ``-log D_p`` (GASIL's ``-log D``)       >= 0
+    ``"neg_log_one_minus_expert_prob"`` ``-log(1 - D_e)`` (GAIL survival bonus) >= 0
+    ``"log_expert_prob"``               ``log D_e`` (a per-step penalty)        <= 0
+    ``"logit"``                         ``log D_e - log(1 - D_e)`` (IGASIL)     either, 0 at D = 0.5
+    ==================================  =====================================  ====================
+
+    The first two are the same number (``D_p = 1 - D_e``): they are the source's two ways of
+    writing it, one with ``D`` the probability of the policy (GASIL), one of the expert (IGASIL's
+    slide). The logit is the sum of the second and third: ``log D_e + (-log(1 - D_e))``.
+
+    Examples:
+        >>> import torch
+        >>> z = torch.tensor([0.0])  # D = 0.5
+        >>> [round(imitation_reward(z, f).item(), 4) for f in REWARD_FORMS]
+        [0.6931, 0.6931, -0.6931, 0.0]
+    """
+    if form == "neg_log_policy_prob" or form == "neg_log_one_minus_expert_prob":
+        return F.softplus(expert_logit)
+    if form == "log_expert_prob":
+        return -F.softplus(-expert_logit)
+    if form == "logit":
+        return expert_logit
+    raise ValueError(f"form must be one of {REWARD_FORMS}, got {form!r}")
+
+
+class DiscriminatorReward(Transform):
+    """Writes ``("next", out_key) = reward_coef * r + coef * clip(r_imit)`` from a discriminator.
+
+    ``r_imit`` is one of :data:`REWARD_FORMS` (see :func:`imitation_reward`), computed from the
+    discriminator's score of the pair ``(s_t, a_t)`` at the root of the tensordict:
+
+    * GAIL (pure imitation): ``form="neg_log_policy_prob"``, ``reward_coef=0``;
+    * GASIL's shaping ``r - alpha log D_p``: ``form="neg_log_policy_prob"``, ``coef=alpha``;
+    * IGASIL's ``r + lambda (log D_e - log(1 - D_e))``: ``form="logit"``, ``coef=lambda``.
+
+    The discriminator is run under :func:`torch.no_grad`: the shaped reward never carries a
+    graph, so no gradient reaches the discriminator through the policy's loss (it is trained
+    only by its own :class:`~torchrl.objectives.GAILLoss`).
+
+    It works as an env transform (the reward is computed with the discriminator as it is at
+    collection time) and, through :meth:`forward`, on a batch of transitions such as a replay-buffer
+    sample or a collected batch (GASIL recomputes it after each discriminator update). With
+    ``out_key`` equal to ``reward_key`` the env's reward is replaced in place; otherwise the
+    shaped reward is a new entry registered in the observation spec (``env.reward_key`` stays the
+    task reward; point the value estimator's ``reward`` key at ``out_key``). Keys may be nested,
+    e.g. ``(group, "observation")`` with one discriminator score per agent.
+
+    Args:
+        discriminator (TensorDictModuleBase): reads its ``in_keys`` and writes a logit
+            (``logit_key``) or a probability (``probability_key``), e.g.
+            :class:`~torchrl_hrl.modules.discriminator.Discriminator`.
+
+    Keyword Args:
+        form (str, optional): one of :data:`REWARD_FORMS`. Defaults to ``"neg_log_policy_prob"``.
+        coef (float, optional): ``lambda`` / ``alpha`` on the imitation reward. Defaults to ``1.0``.
+        reward_coef (float, optional): factor on the env reward (``0`` for pure GAIL). Defaults to ``1.0``.
+        clip (tuple of float, optional): ``(low, high)`` bounds on ``r_imit`` before ``coef``.
+        discriminator_output (str, optional): what the discriminator's probability is the
+            probability *of*: ``"expert"`` (TorchRL's GAILLoss convention, the default) or ``"policy"``.
+        logit_key (NestedKey, optional): the discriminator's logit entry; defaults to its
+            ``logit_key`` attribute when it has one. When ``None`` the probability is read instead.
+        probability_key (NestedKey, optional): the probability entry, used without a logit.
+            Defaults to the discriminator's ``out_key`` attribute, else ``"d_logits"``.
+        reward_key (NestedKey, optional): the env reward under ``"next"``. Defaults to ``"reward"``.
+        out_key (NestedKey, optional): the shaped reward under ``"next"``. Defaults to ``"shaped_reward"``.
+        imitation_key (NestedKey, optional): if given, ``r_imit`` (after clipping, before ``coef``)
+            is also written under ``"next"``. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> # A stand-in discriminator whose logit is the first observation entry.
+        >>> disc = TensorDictModule(lambda s: s[..., :1], in_keys=["observation"], out_keys=["d_logit"])
+        >>> t = DiscriminatorReward(disc, form="logit", coef=0.5, logit_key="d_logit")
+        >>> data = TensorDict(observation=torch.tensor([[0.0], [2.0]]),
+        ...     next=TensorDict(reward=torch.tensor([[1.0], [1.0]]), batch_size=[2]), batch_size=[2])
+        >>> t(data)["next", "shaped_reward"]  # 1 + 0.5 * logit; D = 0.5 gives 0
+        tensor([[1.],
+                [2.]])
+
+        On an env, GASIL's ``r - alpha log D_p`` (here with a freshly built discriminator):
+
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_hrl.envs import PointNavEnv
+        >>> from torchrl_hrl.modules.discriminator import Discriminator
+        >>> env = TransformedEnv(PointNavEnv(batch_size=[2]), DiscriminatorReward(
+        ...     Discriminator(2, 2, num_cells=(8,)), coef=0.1, imitation_key="imitation_reward"))
+        >>> check_env_specs(env)
+        >>> td = env.rollout(3)
+        >>> bool((td["next", "imitation_reward"] > 0).all())  # -log D_p > 0
+        True
+    """
+
+    def __init__(
+        self,
+        discriminator: TensorDictModuleBase,
+        *,
+        form: str = "neg_log_policy_prob",
+        coef: float = 1.0,
+        reward_coef: float = 1.0,
+        clip: Sequence[float] | None = None,
+        discriminator_output: str = "expert",
+        logit_key: NestedKey | None = "__from_discriminator__",
+        probability_key: NestedKey | None = None,
+        reward_key: NestedKey = "reward",
+        out_key: NestedKey = "shaped_reward",
+        imitation_key: NestedKey | None = None,
+    ):
+        if not isinstance(discriminator, torch.nn.Module) or not hasattr(discriminator, "in_keys"):
+            raise TypeError(
+                f"discriminator must be a TensorDictModuleBase with in_keys, got {type(discriminator).__name__}"
+            )
+        if form not in REWARD_FORMS:
+            raise ValueError(f"form must be one of {REWARD_FORMS}, got {form!r}")
+        if discriminator_output not in ("expert", "policy"):
+            raise ValueError(f"discriminator_output must be 'expert' or 'policy', got {discriminator_output!r}")
+        coef = _finite(coef, "coef")
+        reward_coef = _finite(reward_coef, "reward_coef")
+        if clip is not None:
+            if isinstance(clip, (str, bytes)) or len(clip) != 2:
+                raise ValueError(f"clip must be None or a (low, high) pair, got {clip!r}")
+            lo, hi = (_finite(c, "clip") for c in clip)
+            if not lo < hi:
+                raise ValueError(f"clip must have low < high, got {clip!r}")
+            clip = (lo, hi)
+        if logit_key == "__from_discriminator__":
+            logit_key = getattr(discriminator, "logit_key", None)
+        if probability_key is None:
+            probability_key = getattr(discriminator, "out_key", "d_logits")
+        reward_key = check_key(reward_key, "reward_key")
+        out_key = check_key(out_key, "out_key")
+        if imitation_key is not None:
+            imitation_key = check_key(imitation_key, "imitation_key")
+            if imitation_key in (out_key, reward_key):
+                raise ValueError(f"imitation_key={imitation_key!r} must differ from out_key and reward_key")
+        super().__init__(in_keys=list(discriminator.in_keys), out_keys=[out_key])
+        self.discriminator = discriminator
+        self.form = form
+        self.coef = coef
+        self.reward_coef = reward_coef
+        self.clip = clip
+        self.discriminator_output = discriminator_output
+        self.logit_key = None if logit_key is None else check_key(logit_key, "logit_key")
+        self.probability_key = check_key(probability_key, "probability_key")
+        self.reward_key = reward_key
+        self.out_key = out_key
+        self.imitation_key = imitation_key
+
+    # ---------------------------------------------------------------- computation
+    @torch.no_grad()
+    def expert_logit(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log D_e - log(1 - D_e)`` for the pairs at the root of ``tensordict`` (no graph)."""
+        missing = [k for k in self.discriminator.in_keys if k not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(f"DiscriminatorReward: the discriminator reads {missing}, absent from the data")
+        out = self.discriminator(tensordict.select(*self.discriminator.in_keys).copy())
+        if self.logit_key is not None and self.logit_key in out.keys(True):
+            z = out.get(self.logit_key)
+        else:
+            p = out.get(self.probability_key).clamp(1e-6, 1 - 1e-6)
+            z = torch.log(p) - torch.log1p(-p)
+        z = z.detach()
+        return z if self.discriminator_output == "expert" else -z
+
+    def shaped(self, tensordict: TensorDictBase, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(shaped reward, r_imit)`` for the pairs of ``tensordict`` and the env ``reward``."""
+        r_imit = imitation_reward(self.expert_logit(tensordict), self.form)
+        if self.clip is not None:
+            r_imit = r_imit.clamp(*self.clip)
+        r_imit = r_imit.to(reward.dtype)
+        if r_imit.shape != reward.shape:
+            try:
+                r_imit = r_imit.expand_as(reward)
+            except RuntimeError:
+                raise ValueError(
+                    f"DiscriminatorReward: the discriminator gave shape {tuple(r_imit.shape)}, the reward "
+                    f"{self.reward_key!r} has shape {tuple(reward.shape)}"
+                ) from None
+        return self.reward_coef * reward + self.coef * r_imit, r_imit
+
+    def _write(self, source: TensorDictBase, next_td: TensorDictBase) -> None:
+        shaped, r_imit = self.shaped(source, next_td.get(self.reward_key))
+        next_td.set(self.out_key, shaped)
+        if self.imitation_key is not None:
+            next_td.set(self.imitation_key, r_imit)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """On transitions (replay-buffer samples, a collected batch): reads ``("next", reward_key)``."""
+        self._write(tensordict, tensordict.get("next"))
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._write(tensordict, next_tensordict)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # No reward before the first step: zeros shaped like the env reward keep the spec.
+        new = [k for k in self._new_keys() if k not in tensordict_reset.keys(True)]
+        if new:
+            zero = self.parent.full_reward_spec[self.reward_key].zero()
+            for key in new:
+                tensordict_reset.set(key, zero.clone())
+        return tensordict_reset
+
+    # ---------------------------------------------------------------- specs
+    def _new_keys(self) -> list[NestedKey]:
+        keys = [] if self.out_key == self.reward_key else [self.out_key]
+        return keys + ([self.imitation_key] if self.imitation_key is not None else [])
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        parent = self.parent
+        reward_spec = parent.full_reward_spec if parent is not None else None
+        if reward_spec is None or self.reward_key not in reward_spec.keys(True, True):
+            have = [] if reward_spec is None else list(reward_spec.keys(True, True))
+            raise ValueError(f"reward_key={self.reward_key!r} is not a reward of the env (rewards: {have})")
+        taken = set(parent.done_keys) | (set(parent.reward_keys) - {self.reward_key})
+        for key in self._new_keys():
+            if key in taken:
+                raise ValueError(f"DiscriminatorReward: {key!r} is one of the env's reward or done keys")
+        leaf = reward_spec[self.reward_key]
+        for key in self._new_keys():
+            observation_spec[key] = Unbounded(shape=leaf.shape, dtype=leaf.dtype, device=leaf.device)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(form={self.form!r}, coef={self.coef}, reward_coef={self.reward_coef}, "
+            f"clip={self.clip}, reward_key={self.reward_key!r}, out_key={self.out_key!r})"
+        )
+
+
+def _finite(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite float, got {value!r}")
+    return float(value)
