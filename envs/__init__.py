@@ -27,6 +27,7 @@ from torchrl_hrl.envs.ant_maze import (
     plot_task,
 )
 from torchrl_hrl.envs.point_nav import U_MAZE, PointNavEnv, maze_walls
+from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_expected_reward
 
 #: gymnasium id -> entry point of HIRO's Ant tasks.
 ANT_ENV_IDS = {
@@ -58,8 +59,10 @@ __all__ = [
     "AntMazeTaskEnv",
     "AntPushEnv",
     "PointNavEnv",
+    "StochasticDecisionEnv",
     "U_MAZE",
     "maze_walls",
+    "optimal_expected_reward",
     "plot_task",
     "register_ant_envs",
 ]

@@ -15,7 +15,6 @@ learning_curve.png into --out (default runs/gasil_mujoco/<timestamp>).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import sys
 import time
@@ -23,7 +22,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import (
@@ -41,6 +39,7 @@ from tqdm import tqdm
 from torchrl_hrl.experiment import (
     MetricsWriter,
     load_checkpoint,
+    parse_preset_config,
     rng_state,
     run_dir,
     save_checkpoint,
@@ -116,13 +115,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    return tyro.cli(Config, default=base, args=argv)
+    return parse_preset_config(Config, PRESETS, argv)
 
 
 def make_env(cfg: Config, norm_state: dict | None = None, num_envs: int = 1) -> TransformedEnv:

@@ -16,14 +16,12 @@ Writes config.json, metrics.csv, summary.json, checkpoint.pt and success_vs_fram
 from __future__ import annotations
 
 import csv
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
@@ -32,6 +30,7 @@ from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.experiment import (
     MetricsWriter,
     load_checkpoint,
+    parse_preset_config,
     run_dir,
     save_checkpoint,
     write_config,
@@ -88,13 +87,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    return tyro.cli(Config, default=base, args=argv)
+    return parse_preset_config(Config, PRESETS, argv)
 
 
 def make_env(cfg: Config, num_envs: int) -> PointNavEnv:

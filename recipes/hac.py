@@ -12,7 +12,6 @@ training success vs episodes) into --out (default runs/hac/<timestamp>).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
@@ -20,7 +19,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from torchrl.envs import GymEnv, ObservationNorm, TransformedEnv
 from tqdm import tqdm
 
@@ -28,6 +26,7 @@ from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.experiment import (
     MetricsWriter,
     load_checkpoint,
+    parse_preset_config,
     rng_state,
     run_dir,
     save_checkpoint,
@@ -94,12 +93,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    cfg = tyro.cli(Config, default=dataclasses.replace(Config(), preset=preset, **PRESETS[preset]), args=argv)
+    cfg = parse_preset_config(Config, PRESETS, argv)
     if cfg.levels not in (1, 2, 3, 4):
         raise SystemExit(f"--levels must be 1..4, got {cfg.levels}")
     return cfg

@@ -11,7 +11,6 @@ summary.json, checkpoint.pt and reward_curve.png into --out (default runs/hdqn_s
 
 from __future__ import annotations
 
-import dataclasses
 import statistics
 import sys
 import time
@@ -19,7 +18,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from torchrl.envs import Compose, InitTracker, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm import tqdm
@@ -28,6 +26,7 @@ from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_
 from torchrl_hrl.experiment import (
     MetricsWriter,
     load_checkpoint,
+    parse_preset_config,
     run_dir,
     save_checkpoint,
     write_config,
@@ -80,13 +79,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    cfg = tyro.cli(Config, default=base, args=argv)
+    cfg = parse_preset_config(Config, PRESETS, argv)
     bad = [a for a in cfg.agents if a not in AGENTS]
     if bad:
         raise SystemExit(f"--agents must be among {AGENTS}, got {bad}")

@@ -14,7 +14,6 @@ trajectory.png (top-down, with the subgoals) into --out (default runs/hiro_ant/<
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import sys
 from dataclasses import dataclass
@@ -22,13 +21,18 @@ from typing import Literal
 
 import gymnasium as gym
 import torch
-import tyro
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_hrl.envs.ant_maze import plot_task
 from torchrl_hrl.envs.torchrl_factory import make_torchrl_env
-from torchrl_hrl.experiment import MetricsWriter, run_dir, write_config, write_json
+from torchrl_hrl.experiment import (
+    MetricsWriter,
+    parse_preset_config,
+    run_dir,
+    write_config,
+    write_json,
+)
 from torchrl_hrl.hiro import make_hiro
 from torchrl_hrl.hiro_training import LoopState, resume, train
 from torchrl_hrl.plotting import plot_curves
@@ -83,11 +87,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = argv[argv.index("--preset") + 1] if "--preset" in argv else "paper"
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    return tyro.cli(Config, default=base, args=argv)
+    return parse_preset_config(Config, PRESETS, argv, default="paper")
 
 
 def env_id(cfg: Config) -> str:

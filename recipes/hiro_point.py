@@ -17,12 +17,17 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_hrl.envs import PointNavEnv
-from torchrl_hrl.experiment import MetricsWriter, run_dir, write_config, write_json
+from torchrl_hrl.experiment import (
+    MetricsWriter,
+    parse_preset_config,
+    run_dir,
+    write_config,
+    write_json,
+)
 from torchrl_hrl.hiro import make_hiro
 from torchrl_hrl.hiro_training import LoopState, resume, train
 from torchrl_hrl.plotting import plot_curves, plot_topdown
@@ -90,13 +95,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    return tyro.cli(Config, default=base, args=argv)
+    return parse_preset_config(Config, PRESETS, argv)
 
 
 def with_task_defaults(cfg: Config) -> Config:

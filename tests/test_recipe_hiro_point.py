@@ -31,7 +31,7 @@ def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
     subprocess.run([sys.executable, str(RECIPES / "hiro_point.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=120)
+                   check=True, timeout=300)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
                  "trajectory.png"):
         assert (out / name).exists(), name

@@ -25,6 +25,30 @@ def run_dir(recipe: str, out: str | None) -> Path:
     return path
 
 
+def parse_preset_config(config_cls: type, presets: Mapping[str, Mapping[str, Any]], argv: list[str],
+                        default: str = "default"):
+    """A recipe's config from its CLI: ``--preset`` picks the defaults, any other flag overrides them.
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Config:
+        ...     preset: str = "default"
+        ...     frames: int = 100
+        >>> parse_preset_config(Config, {"default": {}, "smoke": {"frames": 10}}, ["--preset", "smoke"])
+        Config(preset='smoke', frames=10)
+        >>> parse_preset_config(Config, {"default": {}, "smoke": {"frames": 10}}, ["--preset", "smoke", "--frames", "5"])
+        Config(preset='smoke', frames=5)
+    """
+    import tyro
+
+    preset = argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else default
+    if preset not in presets:
+        raise SystemExit(f"--preset must be one of {sorted(presets)}, got {preset!r}")
+    base = dataclasses.replace(config_cls(), preset=preset, **presets[preset])
+    return tyro.cli(config_cls, default=base, args=argv)
+
+
 def write_json(path: Path, data: Mapping[str, Any]) -> None:
     """Write ``data`` as indented JSON, atomically."""
     tmp = path.with_suffix(path.suffix + ".tmp")

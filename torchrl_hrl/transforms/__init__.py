@@ -1,7 +1,25 @@
-"""Env and replay-buffer transforms: HIRO's goal transition, intrinsic reward and goal correction."""
+"""Env and replay-buffer transforms: HIRO's goal transition, intrinsic reward and goal correction,
+h-DQN's goal-reached critic, discriminator (imitation) rewards, delayed rewards."""
 
+from torchrl_hrl.transforms.delayed_reward import DelayedReward
+from torchrl_hrl.transforms.discriminator_reward import (
+    REWARD_FORMS,
+    DiscriminatorReward,
+    imitation_reward,
+)
 from torchrl_hrl.transforms.goal_correction import OffPolicyGoalCorrection
+from torchrl_hrl.transforms.goal_reached import GoalReached, goal_equals
 from torchrl_hrl.transforms.goal_transition import GoalTransition
 from torchrl_hrl.transforms.intrinsic_reward import IntrinsicReward
 
-__all__ = ["GoalTransition", "IntrinsicReward", "OffPolicyGoalCorrection"]
+__all__ = [
+    "REWARD_FORMS",
+    "DelayedReward",
+    "DiscriminatorReward",
+    "GoalReached",
+    "GoalTransition",
+    "IntrinsicReward",
+    "OffPolicyGoalCorrection",
+    "goal_equals",
+    "imitation_reward",
+]
