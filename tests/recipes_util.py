@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
@@ -15,3 +16,18 @@ def load_recipe(name: str):
     sys.modules[spec.name] = module  # dataclasses look their module up while the script runs
     spec.loader.exec_module(module)
     return module
+
+
+def cli_flags(overrides: dict) -> list[str]:
+    """``{"total_frames": 800, "correction": False}`` -> ``["--total-frames", "800", "--no-correction"]``."""
+    args = []
+    for k, v in overrides.items():
+        flag = f"--{k.replace('_', '-')}"
+        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    return args
+
+
+def run_smoke(name: str, out, *extra: str, timeout: int = 300) -> None:
+    """Run ``recipes/<name>.py --preset smoke --out OUT`` as a user does, in a fresh process."""
+    subprocess.run([sys.executable, str(RECIPES / f"{name}.py"), "--preset", "smoke", "--out", str(out), *extra],
+                   check=True, timeout=timeout)

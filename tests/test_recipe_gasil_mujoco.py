@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
-from recipes_util import RECIPES, load_recipe
+from recipes_util import cli_flags, load_recipe, run_smoke
 
 recipe = load_recipe("gasil_mujoco")
 
@@ -23,17 +21,14 @@ def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--total-frames", "1024", "--frames-per-batch", "512",
             "--num-envs", "2", "--max-episode-steps", "100", "--eval-every", "512", "--checkpoint-every", "512",
             "--obs-norm-steps", "50", "--disc-updates", "2", "--epochs", "1"]
-    for k, v in overrides.items():
-        flag = f"--{k.replace('_', '-')}"
-        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    args += cli_flags(overrides)
     return recipe.parse_config(args)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run (PPO + GASIL on delayed HalfCheetah), as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "gasil_mujoco.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=180)
+    run_smoke("gasil_mujoco", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "demos.pt", "learning_curve.png"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())

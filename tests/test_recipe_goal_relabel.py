@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
-from recipes_util import RECIPES, load_recipe
+from recipes_util import load_recipe, run_smoke
 
 torch.set_num_threads(1)
 recipe = load_recipe("goal_relabel")
@@ -30,8 +28,7 @@ def tiny(out, *extra):
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "goal_relabel.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=120)
+    run_smoke("goal_relabel", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "success_vs_frames.png"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from recipes_util import RECIPES, load_recipe
+from recipes_util import cli_flags, load_recipe, run_smoke
 
 recipe = load_recipe("hac")
 
@@ -21,9 +19,7 @@ def rows(path):
 def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--episodes", "4", "--eval-every", "2", "--eval-episodes", "2",
             "--checkpoint-every", "2", "--updates-per-episode", "4"]
-    for k, v in overrides.items():
-        flag = f"--{k.replace('_', '-')}"
-        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    args += cli_flags(overrides)
     return recipe.parse_config(args)
 
 
@@ -34,8 +30,7 @@ def strip(rs):
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "hac.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=300)
+    run_smoke("hac", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "success.png"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from recipes_util import RECIPES, load_recipe
+from recipes_util import cli_flags, load_recipe, run_smoke
 
 recipe = load_recipe("hdqn_sdp")
 
@@ -21,17 +19,14 @@ def rows(path):
 def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--num-seeds", "1", "--total-frames", "800",
             "--warmup-frames", "200", "--log-every", "400", "--eval-episodes", "50"]
-    for k, v in overrides.items():
-        flag = f"--{k.replace('_', '-')}"
-        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    args += cli_flags(overrides)
     return recipe.parse_config(args)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "hdqn_sdp.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=180)
+    run_smoke("hdqn_sdp", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "reward_curve.png",
                  "hdqn/seed0/metrics.csv", "dqn/seed1/metrics.csv"):
         assert (out / name).exists(), name

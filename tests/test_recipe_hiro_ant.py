@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from recipes_util import RECIPES, load_recipe
+from recipes_util import load_recipe, run_smoke
 
 recipe = load_recipe("hiro_ant")
 
@@ -21,8 +19,7 @@ def rows(path):
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run of the main job, as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "hiro_ant.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=300)
+    run_smoke("hiro_ant", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
                  "trajectory.png"):
         assert (out / name).exists(), name

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from recipes_util import RECIPES, load_recipe
+from recipes_util import cli_flags, load_recipe, run_smoke
 
 recipe = load_recipe("hiro_point")
 
@@ -21,17 +19,14 @@ def rows(path):
 def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--total-frames", "1600", "--warmup-frames", "400",
             "--eval-every", "800", "--checkpoint-every", "800"]
-    for k, v in overrides.items():
-        flag = f"--{k.replace('_', '-')}"
-        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+    args += cli_flags(overrides)
     return recipe.parse_config(args)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "hiro_point.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=300)
+    run_smoke("hiro_point", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
                  "trajectory.png"):
         assert (out / name).exists(), name
