@@ -11,8 +11,9 @@ REINFORCE step with the optimal baseline every 1000 episodes, step size 10 * 0.9
 at most 6000 steps. Hierarchical: epsilon-greedy (0.2) Q-learning over a 20 x 20 tiling chooses
 up to 10 calls of two rotated (and, for the region task, shortened) subtasks, each a Gaussian
 linear policy over 5 x 5 x 10 x 5 tiles with 3 offsets, stepped every 500 of its episodes. The
-default steps the subtasks by 3 and gives the top level 3 offset tilings; ``--preset paper`` uses
-the thesis's 1 and 1 (docs/hpg_ship_steering.md, deviation 6).
+default steps the subtasks by 3, gives the top level 3 offset tilings and keeps the subtasks'
+sigma fixed at 1; ``--preset paper`` uses the thesis's 1, 1 and a learned sigma
+(docs/hpg_ship_steering.md, deviations 6 and 7).
 
 Writes config.json, metrics.csv, summary.json, checkpoint.pt and learning_curve_<task>.png
 into --out (default runs/hpg_ship_steering/<timestamp>).
@@ -80,16 +81,17 @@ class Config:
     region_distances: int = 5
     # both: the Gaussian's initial sigma (not given in the thesis) and whether it is learned
     init_std: float = 1.0
-    learn_std: bool = True
+    learn_std: bool = True  # the flat learner's sigma
+    low_learn_std: bool = False  # the subtasks' sigma; thesis: learned (deviation 7)
 
 
 PRESETS = {
     "default": {},
     "smoke": dict(episodes=200, window=100, eval_every=0, eval_episodes=100, flat_max_steps=600,
                   low_max_steps=200, low_batch=50),
-    # The thesis's settings: the default differs only in the subtasks' step size and the top-level
-    # offset tilings (docs/hpg_ship_steering.md, deviation 6).
-    "paper": dict(low_lr=1.0, top_tilings=1),
+    # The thesis's settings: the default differs only in the subtasks' step size, the top-level
+    # offset tilings (docs/hpg_ship_steering.md, deviation 6) and the subtasks' fixed sigma (deviation 7).
+    "paper": dict(low_lr=1.0, top_tilings=1, low_learn_std=True),
 }
 
 
@@ -114,7 +116,7 @@ def make_learner(cfg: Config, task: str, learner: str, generator: torch.Generato
         top_tiles=cfg.top_tiles, top_tilings=cfg.top_tilings, epsilon=cfg.epsilon, q_lr=cfg.q_lr,
         low_tiles=cfg.low_tiles,
         low_tilings=cfg.low_tilings, low_batch=cfg.low_batch, low_lr=cfg.low_lr,
-        low_max_steps=cfg.low_max_steps, init_std=cfg.init_std, learn_std=cfg.learn_std, generator=generator)
+        low_max_steps=cfg.low_max_steps, init_std=cfg.init_std, learn_std=cfg.low_learn_std, generator=generator)
 
 
 def evaluate(agent, n: int, seed: int) -> dict[str, float]:

@@ -81,3 +81,12 @@ def test_bad_config_is_rejected():
         recipe.parse_config(["--preset", "huge"])
     with pytest.raises(SystemExit, match="multiple of --window"):
         recipe.main(recipe.parse_config(["--preset", "smoke", "--episodes", "150", "--window", "100"]))
+
+
+def test_presets_default_vs_paper():
+    """The default's deviations 6-7 (docs/hpg_ship_steering.md); --preset paper is the thesis's settings."""
+    default, paper = recipe.parse_config([]), recipe.parse_config(["--preset", "paper"])
+    assert (default.low_lr, default.top_tilings, default.low_learn_std) == (3.0, 3, False)
+    assert (paper.low_lr, paper.top_tilings, paper.low_learn_std) == (1.0, 1, True)
+    assert default.learn_std and paper.learn_std  # the flat learner learns sigma in both
+    assert (paper.epsilon, paper.max_calls, paper.low_batch, paper.low_tilings) == (0.2, 10, 500, 3)
