@@ -28,13 +28,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-import tyro
 from tqdm import tqdm
 
 from torchrl_hrl.envs.ship_steering import TASKS
 from torchrl_hrl.experiment import (
     MetricsWriter,
     load_checkpoint,
+    parse_preset_config,
     run_dir,
     save_checkpoint,
     write_config,
@@ -97,13 +97,7 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    preset = "default"
-    if "--preset" in argv:
-        preset = argv[argv.index("--preset") + 1]
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    base = dataclasses.replace(Config(), preset=preset, **PRESETS[preset])
-    return tyro.cli(Config, default=base, args=argv)
+    return parse_preset_config(Config, PRESETS, argv)
 
 
 def make_learner(cfg: Config, task: str, learner: str, generator: torch.Generator):

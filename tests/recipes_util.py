@@ -19,11 +19,17 @@ def load_recipe(name: str):
 
 
 def cli_flags(overrides: dict) -> list[str]:
-    """``{"total_frames": 800, "correction": False}`` -> ``["--total-frames", "800", "--no-correction"]``."""
+    """``{"total_frames": 800, "correction": False, "cells": (8, 8)}`` ->
+    ``["--total-frames", "800", "--no-correction", "--cells", "8", "8"]``."""
     args = []
     for k, v in overrides.items():
         flag = f"--{k.replace('_', '-')}"
-        args += ([flag] if v else [f"--no-{flag[2:]}"]) if isinstance(v, bool) else [flag, str(v)]
+        if isinstance(v, bool):
+            args += [flag] if v else [f"--no-{flag[2:]}"]
+        elif isinstance(v, tuple):
+            args += [flag, *map(str, v)]
+        else:
+            args += [flag, str(v)]
     return args
 
 

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from recipes_util import RECIPES, load_recipe
+from recipes_util import load_recipe, run_smoke
 
 recipe = load_recipe("hpg_ship_steering")
 
@@ -21,22 +19,14 @@ def rows(path):
 def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--episodes", "60", "--window", "30", "--eval-episodes", "20",
             "--flat-max-steps", "200", "--low-max-steps", "60", "--low-batch", "20", "--max-calls", "4"]
-    for k, v in overrides.items():
-        flag = f"--{k.replace('_', '-')}"
-        if isinstance(v, bool):
-            args += [flag] if v else [f"--no-{flag[2:]}"]
-        elif isinstance(v, tuple):
-            args += [flag, *map(str, v)]
-        else:
-            args += [flag, str(v)]
+    args += cli_flags(overrides)
     return recipe.parse_config(args)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it: both learners on both tasks."""
     out = tmp_path / "smoke"
-    subprocess.run([sys.executable, str(RECIPES / "hpg_ship_steering.py"), "--preset", "smoke", "--out", str(out)],
-                   check=True, timeout=170)
+    run_smoke("hpg_ship_steering", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve_gate.png",
                  "learning_curve_region.png"):
         assert (out / name).exists(), name
