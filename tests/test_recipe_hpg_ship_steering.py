@@ -6,7 +6,7 @@ import csv
 import json
 
 import pytest
-from recipes_util import load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, run_smoke
 
 recipe = load_recipe("hpg_ship_steering")
 
