@@ -27,6 +27,7 @@ from torchrl_hrl.envs.ant_maze import (
     plot_task,
 )
 from torchrl_hrl.envs.point_nav import U_MAZE, PointNavEnv, maze_walls
+from torchrl_hrl.envs.ship_steering import ShipSteeringEnv, ShipTask
 from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_expected_reward
 
 #: gymnasium id -> entry point of HIRO's Ant tasks.
@@ -59,6 +60,8 @@ __all__ = [
     "AntMazeTaskEnv",
     "AntPushEnv",
     "PointNavEnv",
+    "ShipSteeringEnv",
+    "ShipTask",
     "StochasticDecisionEnv",
     "U_MAZE",
     "maze_walls",

@@ -4,6 +4,11 @@ from torchrl_hrl.objectives.gcsl import GCSLLoss
 from torchrl_hrl.objectives.hac import BoundedTD0Estimator, HACLoss, make_hac_critic
 from torchrl_hrl.objectives.hdqn import HDQNLoss, OptionTransitionBuilder
 from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
+from torchrl_hrl.objectives.reinforce_baseline import (
+    ReinforceOptimalBaselineLoss,
+    optimal_baseline_gradient,
+)
+from torchrl_hrl.objectives.tabular_q import TileQLearning
 
 __all__ = [
     "BoundedTD0Estimator",
@@ -12,5 +17,8 @@ __all__ = [
     "HDQNLoss",
     "OffPolicyUpdater",
     "OptionTransitionBuilder",
+    "ReinforceOptimalBaselineLoss",
+    "TileQLearning",
     "make_hac_critic",
+    "optimal_baseline_gradient",
 ]

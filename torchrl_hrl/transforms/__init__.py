@@ -1,5 +1,5 @@
 """Env and replay-buffer transforms: HIRO's goal transition, intrinsic reward and goal correction,
-h-DQN's goal-reached critic, discriminator (imitation) rewards, delayed rewards."""
+h-DQN's goal-reached critic, tile coding, discriminator (imitation) rewards, delayed rewards."""
 
 from torchrl_hrl.transforms.delayed_reward import DelayedReward
 from torchrl_hrl.transforms.discriminator_reward import (
@@ -11,6 +11,7 @@ from torchrl_hrl.transforms.goal_correction import OffPolicyGoalCorrection
 from torchrl_hrl.transforms.goal_reached import GoalReached, goal_equals
 from torchrl_hrl.transforms.goal_transition import GoalTransition
 from torchrl_hrl.transforms.intrinsic_reward import IntrinsicReward
+from torchrl_hrl.transforms.tile_coding import TileCoder, TileCoding
 
 __all__ = [
     "REWARD_FORMS",
@@ -20,6 +21,8 @@ __all__ = [
     "GoalTransition",
     "IntrinsicReward",
     "OffPolicyGoalCorrection",
+    "TileCoder",
+    "TileCoding",
     "goal_equals",
     "imitation_reward",
 ]
