@@ -166,6 +166,16 @@ def test_hand_made_c3_episode_end_inside_segment_and_carry():
     assert carried_ids(builder) == [11]
 
 
+def test_unfinished_orphan_is_dropped_not_carried():
+    """A stream that begins mid-segment and ends before the next refresh leaves nothing to carry:
+    env 0 emits its one-frame episode, env 1's lone frame (step 1 of a segment) is dropped."""
+    frames = make_stream([[1], [3]], 1, 2, offsets=[0, 1])
+    builder = SegmentBuilder(2)
+    out = builder(frames)
+    assert out["observation"][:, 0].tolist() == [0.0]
+    assert carried_ids(builder) == []
+
+
 # ----------------------------------------------------------------------------- property tests
 
 

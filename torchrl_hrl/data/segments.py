@@ -368,8 +368,9 @@ class SegmentBuilder:
 
         out = self._gather(work, seg_first, seg_last, seg_id, length, emit, n_seg, device)
 
-        # Commit the new state.
-        keep = (~complete)[seg_id]
+        # Commit the new state. An unfinished orphan is dropped, not carried: it is never emitted, and the
+        # frames that continue it in the next call start a new orphan there.
+        keep = (~complete & valid)[seg_id]
         if keep.any():
             self._carry = {k: v[keep] for k, v in work.items()}
             self._carry_env = env[keep]
