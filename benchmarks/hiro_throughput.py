@@ -14,6 +14,7 @@ In one process, on the same env and agent (HIRO's paper settings):
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,15 +28,8 @@ from torchrl_hrl.hiro_training import LoopState, train
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def load_recipe():
-    import importlib.util
-    import sys
-
-    spec = importlib.util.spec_from_file_location("hiro_ant_recipe", ROOT / "recipes" / "hiro_ant.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+sys.path.insert(0, str(ROOT / "tests"))
+from recipes_util import load_recipe  # noqa: E402  (recipes/ is not a package)
 
 
 def per_call(fn, n: int, warmup: int = 5) -> float:
@@ -55,7 +49,7 @@ def main():
                    help="untimed loop frames first (with --compile: until dynamo has compiled every variant)")
     p.add_argument("--compile", action="store_true")
     a = p.parse_args()
-    recipe = load_recipe()
+    recipe = load_recipe("hiro_ant")
     cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else [])])
     torch.manual_seed(0)
     info = recipe.task(cfg)
