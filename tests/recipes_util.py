@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import subprocess
 import sys
@@ -37,3 +38,14 @@ def run_smoke(name: str, out, *extra: str, timeout: int = 300) -> None:
     """Run ``recipes/<name>.py --preset smoke --out OUT`` as a user does, in a fresh process."""
     subprocess.run([sys.executable, str(RECIPES / f"{name}.py"), "--preset", "smoke", "--out", str(out), *extra],
                    check=True, timeout=timeout)
+
+
+def rows(path) -> list[dict[str, str]]:
+    """The rows of a metrics.csv."""
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def without_time(rs: list[dict[str, str]]) -> list[dict[str, str]]:
+    """Rows without their ``time/`` columns (wall-clock values differ between identical runs)."""
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]

@@ -2,19 +2,13 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
 import torch
-from recipes_util import cli_flags, load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
 
 recipe = load_recipe("gasil_mujoco")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, **overrides):
@@ -59,8 +53,7 @@ def test_ppo_demos_then_gail(tmp_path):
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
-    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
-    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
     assert a["eval/return"] == b["eval/return"]
     c = recipe.main(tiny(tmp_path / "c", seed=1))
     assert c["eval/return"] != a["eval/return"]

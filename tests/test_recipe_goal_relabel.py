@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
 import torch
-from recipes_util import load_recipe, run_smoke
+from recipes_util import load_recipe, rows, run_smoke, without_time
 
 torch.set_num_threads(1)
 recipe = load_recipe("goal_relabel")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, *extra):
@@ -45,8 +39,7 @@ def test_smoke_preset_writes_everything(tmp_path):
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
-    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
-    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
     for m in ("td3_her", "gcsl", "td3"):
         assert a[f"eval/{m}_final_distance"] == b[f"eval/{m}_final_distance"]
     c = recipe.main(tiny(tmp_path / "c", "--seed", "1", "--methods", "gcsl"))

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
-from recipes_util import cli_flags, load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
 
 recipe = load_recipe("hac")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, **overrides):
@@ -21,10 +15,6 @@ def tiny(out, **overrides):
             "--checkpoint-every", "2", "--updates-per-episode", "4"]
     args += cli_flags(overrides)
     return recipe.parse_config(args)
-
-
-def strip(rs):
-    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
 
 
 def test_smoke_preset_writes_everything(tmp_path):
@@ -44,10 +34,10 @@ def test_smoke_preset_writes_everything(tmp_path):
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
-    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
     assert a["frames"] == b["frames"]
     recipe.main(tiny(tmp_path / "c", seed=1))
-    assert strip(rows(tmp_path / "c" / "metrics.csv")) != strip(rows(tmp_path / "a" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "c" / "metrics.csv")) != without_time(rows(tmp_path / "a" / "metrics.csv"))
 
 
 def test_three_levels_on_mountaincar_runs(tmp_path):
@@ -63,7 +53,7 @@ def test_resume_continues_the_same_run(tmp_path):
     recipe.main(tiny(out, episodes=2))
     summary = recipe.main(tiny(out, episodes=4, resume=True))
     assert summary["episodes"] == 4
-    assert strip(rows(out / "metrics.csv")) == strip(rows(full / "metrics.csv"))
+    assert without_time(rows(out / "metrics.csv")) == without_time(rows(full / "metrics.csv"))
 
 
 def test_resume_without_checkpoint_fails_clearly(tmp_path):

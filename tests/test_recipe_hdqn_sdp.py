@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
-from recipes_util import cli_flags, load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
 
 recipe = load_recipe("hdqn_sdp")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, **overrides):
@@ -43,12 +37,11 @@ def test_smoke_preset_writes_everything(tmp_path):
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
-    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
     for sub in ("metrics.csv", "hdqn/seed0/metrics.csv", "dqn/seed0/metrics.csv"):
-        assert strip(rows(tmp_path / "a" / sub)) == strip(rows(tmp_path / "b" / sub)), sub
+        assert without_time(rows(tmp_path / "a" / sub)) == without_time(rows(tmp_path / "b" / sub)), sub
     assert a["train/hdqn_episode_reward_mean"] == b["train/hdqn_episode_reward_mean"]
     recipe.main(tiny(tmp_path / "c", seed=1))
-    assert strip(rows(tmp_path / "c" / "hdqn/seed1/metrics.csv")) != strip(rows(tmp_path / "a" / "hdqn/seed0/metrics.csv"))
+    assert without_time(rows(tmp_path / "c" / "hdqn/seed1/metrics.csv")) != without_time(rows(tmp_path / "a" / "hdqn/seed0/metrics.csv"))
 
 
 def test_resume_skips_finished_runs(tmp_path):

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
-from recipes_util import load_recipe, run_smoke
+from recipes_util import load_recipe, rows, run_smoke
 
 recipe = load_recipe("hiro_ant")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def test_smoke_preset_writes_everything(tmp_path):

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
-from recipes_util import cli_flags, load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
 
 recipe = load_recipe("hiro_point")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, **overrides):
@@ -41,8 +35,7 @@ def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
     ra, rb = rows(tmp_path / "a" / "metrics.csv"), rows(tmp_path / "b" / "metrics.csv")
-    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
-    assert strip(ra) == strip(rb)
+    assert without_time(ra) == without_time(rb)
     assert a["eval/return"] == b["eval/return"]
     c = recipe.main(tiny(tmp_path / "c", seed=1))
     assert c["eval/return"] != a["eval/return"]

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
-from recipes_util import cli_flags, load_recipe, run_smoke
+from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
 
 recipe = load_recipe("hpg_ship_steering")
-
-
-def rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
 
 
 def tiny(out, **overrides):
@@ -43,11 +37,10 @@ def test_smoke_preset_writes_everything(tmp_path):
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a", tasks=("gate",)))
     b = recipe.main(tiny(tmp_path / "b", tasks=("gate",)))
-    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]  # noqa: E731
-    assert strip(rows(tmp_path / "a" / "metrics.csv")) == strip(rows(tmp_path / "b" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
     assert a["gate/hierarchical/eval_success"] == b["gate/hierarchical/eval_success"]
     recipe.main(tiny(tmp_path / "c", tasks=("gate",), seed=1))
-    assert strip(rows(tmp_path / "c" / "metrics.csv")) != strip(rows(tmp_path / "a" / "metrics.csv"))
+    assert without_time(rows(tmp_path / "c" / "metrics.csv")) != without_time(rows(tmp_path / "a" / "metrics.csv"))
 
 
 def test_resume_continues_the_same_run(tmp_path):
