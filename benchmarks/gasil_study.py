@@ -1,0 +1,141 @@
+"""The GASIL study: PPO against PPO + GASIL on delayed HalfCheetah and Hopper, over seeds.
+
+    python benchmarks/gasil_study.py --jobs 2                      # run what is missing, then report
+    python benchmarks/gasil_study.py --report-only                 # table and plots of what is done
+    python benchmarks/gasil_study.py --envs hopper --seeds 0 1 2 -- --total-frames 200000
+
+Runs recipes/gasil_mujoco.py (``--preset paper``: 1M frames; minibatches of 256 unless flags
+after ``--`` say otherwise) for every (env, method, seed) whose summary.json is not yet in
+--out, ``--jobs`` at a time, one thread each. A run stopped part-way (the process killed, the
+session over) is continued from its checkpoint.pt with ``--resume`` the next time. Then prints a
+markdown table (final deterministic evaluation, mean +- std over the finished seeds, the ratio
+GASIL / PPO) and writes docs/img/gasil_study_<env>.png (evaluation return vs frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY_FLAGS = ["--preset", "paper", "--minibatch-size", "256"]
+COLORS = {"ppo": "tab:blue", "gasil": "tab:orange", "gail": "tab:green"}
+
+
+def run_path(out: Path, env: str, method: str, seed: int) -> Path:
+    return out / f"{env}_{method}_s{seed}"
+
+
+def command(path: Path, env: str, method: str, seed: int, extra: list[str]) -> list[str]:
+    cmd = [sys.executable, str(ROOT / "recipes" / "gasil_mujoco.py"), *STUDY_FLAGS, "--env", env,
+           "--method", method, "--seed", str(seed), "--out", str(path), *extra]
+    return cmd + (["--resume"] if (path / "checkpoint.pt").exists() else [])
+
+
+def run_all(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
+    """Run the commands, ``jobs`` at a time; each one's output goes to ``<path>.log``."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    running: list[tuple[subprocess.Popen, Path]] = []
+    failed = []
+    while todo or running:
+        while todo and len(running) < jobs:
+            path, cmd = todo.pop(0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            log = path.with_suffix(".log").open("a")
+            print(f"start: {' '.join(cmd[1:])}", flush=True)
+            running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), path))
+        time.sleep(5)
+        for proc, path in list(running):
+            if proc.poll() is not None:
+                running.remove((proc, path))
+                print(f"{'done' if proc.returncode == 0 else 'FAILED'}: {path} (log {path.with_suffix('.log')})",
+                      flush=True)
+                if proc.returncode:
+                    failed.append(path)
+    if failed:
+        raise SystemExit(f"{len(failed)} run(s) failed: {', '.join(map(str, failed))}")
+
+
+def eval_curve(path: Path) -> tuple[list[float], list[float]]:
+    with (path / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r.get("eval/return")]
+    return [float(r["frames"]) for r in rows], [float(r["eval/return"]) for r in rows]
+
+
+def mean_std(xs: list[float]) -> str:
+    return f"{statistics.mean(xs):,.1f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:,.1f}"
+
+
+def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plot_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    print("| task | method | seeds done | final eval return per seed | mean ± std | frames | wall s / run |")
+    print("|---|---|---|---|---|---|---|")
+    for env in envs:
+        means = {}
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for method in methods:
+            done = [s for s in seeds if (run_path(out, env, method, s) / "summary.json").exists()]
+            sums = [json.loads((run_path(out, env, method, s) / "summary.json").read_text()) for s in done]
+            if sums:
+                finals = [s["eval/return"] for s in sums]
+                means[method] = statistics.mean(finals)
+                print(f"| delayed {env} | {method} | {', '.join(map(str, done))} | "
+                      f"{' / '.join(f'{x:,.1f}' for x in finals)} | {mean_std(finals)} | {sums[0]['frames']:,} | "
+                      f"{statistics.mean(s['wall_seconds'] for s in sums):,.0f} |")
+            curves = [eval_curve(run_path(out, env, method, s)) for s in seeds
+                      if (run_path(out, env, method, s) / "metrics.csv").exists()]
+            for i, (x, y) in enumerate(curves):
+                ax.plot(x, y, color=COLORS.get(method), alpha=0.8 if len(curves) == 1 else 0.3, lw=1,
+                        label=f"{method.upper()} ({len(curves)} seeds)" if i == 0 else None)
+            if len(curves) > 1:
+                n = min(len(c[0]) for c in curves)
+                ax.plot(curves[0][0][:n], [statistics.mean(c[1][i] for c in curves) for i in range(n)],
+                        color=COLORS.get(method), lw=2)
+        if "ppo" in means and "gasil" in means and means["ppo"] > 0:
+            print(f"| delayed {env} | GASIL / PPO (ratio of means) | | | **{means['gasil'] / means['ppo']:.2f}** | | |")
+        ax.set_xlabel("frames")
+        ax.set_ylabel("evaluation return (undelayed, deterministic)")
+        ax.set_title(f"delayed {env}: per seed (thin) and mean (thick)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        plot_dir.mkdir(parents=True, exist_ok=True)
+        fig.savefig(plot_dir / f"gasil_study_{env}.png", dpi=120)
+        plt.close(fig)
+    print(f"plots: {plot_dir}/gasil_study_<env>.png")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=["halfcheetah", "hopper"])
+    parser.add_argument("--methods", nargs="+", default=["ppo", "gasil"])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one thread each)")
+    parser.add_argument("--out", type=Path, default=Path("runs/gasil_study"))
+    parser.add_argument("--plot-dir", type=Path, default=ROOT / "docs" / "img")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("extra", nargs=argparse.REMAINDER, help="after --: flags passed on to the recipe")
+    args = parser.parse_args()
+    extra = args.extra[1:] if args.extra[:1] == ["--"] else args.extra
+    if not args.report_only:
+        # seed-major order, so that a study cut short has whole seeds of every (env, method)
+        todo = [(run_path(args.out, e, m, s), command(run_path(args.out, e, m, s), e, m, s, extra))
+                for s in args.seeds for e in args.envs for m in args.methods
+                if not (run_path(args.out, e, m, s) / "summary.json").exists()]
+        run_all(todo, max(args.jobs, 1))
+    report(args.out, args.envs, args.methods, args.seeds, args.plot_dir)
+
+
+if __name__ == "__main__":
+    main()
