@@ -12,7 +12,8 @@ from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
 
 from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv
-from torchrl_hrl.hdqn import GoalAdaptiveEGreedy, MetaControllerStep, make_flat_dqn, make_hdqn
+from torchrl_hrl.hdqn import make_flat_dqn, make_hdqn
+from torchrl_hrl.modules import GoalAdaptiveEGreedy, MetaControllerStep
 from torchrl_hrl.objectives.hdqn import HDQNLoss, OptionTransitionBuilder
 from torchrl_hrl.transforms.goal_reached import GoalReached
 

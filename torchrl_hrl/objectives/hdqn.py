@@ -46,7 +46,7 @@ class HDQNLoss(LossModule):
             writes ``goal_key`` (its action) and ``"action_value"``. TorchRL 0.14's ``QValueActor``
             only accepts the action key ``"action"``, so build it as a ``TensorDictSequential`` of the
             network and a :class:`~torchrl.modules.QValueModule` writing ``goal_key``
-            (:func:`torchrl_hrl.hdqn.make_meta_controller` does).
+            (:func:`torchrl_hrl.modules.make_meta_controller` does).
         controller_value_network (QValueActor): ``Q1(s, a; g)``; reads the observation and the
             goal and writes the primitive action and ``"action_value"``.
 
