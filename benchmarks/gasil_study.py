@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from study_util import mean_std, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY_FLAGS = ["--preset", "paper", "--minibatch-size", "256"]
@@ -39,38 +38,10 @@ def command(path: Path, env: str, method: str, seed: int, extra: list[str]) -> l
     return cmd + (["--resume"] if (path / "checkpoint.pt").exists() else [])
 
 
-def run_all(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
-    """Run the commands, ``jobs`` at a time; each one's output goes to ``<path>.log``."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    running: list[tuple[subprocess.Popen, Path]] = []
-    failed = []
-    while todo or running:
-        while todo and len(running) < jobs:
-            path, cmd = todo.pop(0)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            log = path.with_suffix(".log").open("a")
-            print(f"start: {' '.join(cmd[1:])}", flush=True)
-            running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), path))
-        time.sleep(5)
-        for proc, path in list(running):
-            if proc.poll() is not None:
-                running.remove((proc, path))
-                print(f"{'done' if proc.returncode == 0 else 'FAILED'}: {path} (log {path.with_suffix('.log')})",
-                      flush=True)
-                if proc.returncode:
-                    failed.append(path)
-    if failed:
-        raise SystemExit(f"{len(failed)} run(s) failed: {', '.join(map(str, failed))}")
-
-
 def eval_curve(path: Path) -> tuple[list[float], list[float]]:
     with (path / "metrics.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r.get("eval/return")]
     return [float(r["frames"]) for r in rows], [float(r["eval/return"]) for r in rows]
-
-
-def mean_std(xs: list[float]) -> str:
-    return f"{statistics.mean(xs):,.1f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:,.1f}"
 
 
 def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plot_dir: Path) -> None:
@@ -91,7 +62,7 @@ def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plo
                 finals = [s["eval/return"] for s in sums]
                 means[method] = statistics.mean(finals)
                 print(f"| delayed {env} | {method} | {', '.join(map(str, done))} | "
-                      f"{' / '.join(f'{x:,.1f}' for x in finals)} | {mean_std(finals)} | {sums[0]['frames']:,} | "
+                      f"{' / '.join(f'{x:,.1f}' for x in finals)} | {mean_std(finals, ',.1f')} | {sums[0]['frames']:,} | "
                       f"{statistics.mean(s['wall_seconds'] for s in sums):,.0f} |")
             curves = [eval_curve(run_path(out, env, method, s)) for s in seeds
                       if (run_path(out, env, method, s) / "metrics.csv").exists()]
@@ -109,11 +80,7 @@ def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plo
         ax.set_title(f"delayed {env}: per seed (thin) and mean (thick)")
         ax.grid(alpha=0.3)
         ax.legend()
-        fig.tight_layout()
-        plot_dir.mkdir(parents=True, exist_ok=True)
-        fig.savefig(plot_dir / f"gasil_study_{env}.png", dpi=120)
-        plt.close(fig)
-    print(f"plots: {plot_dir}/gasil_study_<env>.png")
+        save_figure(fig, plot_dir / f"gasil_study_{env}.png")
 
 
 def main() -> None:
@@ -130,10 +97,10 @@ def main() -> None:
     extra = args.extra[1:] if args.extra[:1] == ["--"] else args.extra
     if not args.report_only:
         # seed-major order, so that a study cut short has whole seeds of every (env, method)
-        todo = [(run_path(args.out, e, m, s), command(run_path(args.out, e, m, s), e, m, s, extra))
+        todo = [(run_path(args.out, e, m, s).with_suffix(".log"), command(run_path(args.out, e, m, s), e, m, s, extra))
                 for s in args.seeds for e in args.envs for m in args.methods
                 if not (run_path(args.out, e, m, s) / "summary.json").exists()]
-        run_all(todo, max(args.jobs, 1))
+        run_commands(todo, args.jobs)
     report(args.out, args.envs, args.methods, args.seeds, args.plot_dir)
 
 

@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from study_util import mean_std, save_figure
+
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = {"hiro": [], "nocorr": ["--no-correction"]}
 LABELS = {"hiro": "HIRO", "nocorr": "HIRO without correction"}
@@ -37,10 +39,6 @@ def curve(path: Path) -> tuple[list[float], list[float]]:
     return [float(r["frames"]) for r in rows], [float(r["eval/success"]) for r in rows]
 
 
-def mean_std(xs: list[float]) -> str:
-    return f"{statistics.mean(xs):.2f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:.2f}"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -57,9 +55,9 @@ def main() -> None:
         cs = [curve(args.out / f"{variant}_s{s}") for s in args.seeds]
         curves[variant] = cs
         first = [next((x for x, y in zip(*c, strict=True) if y >= 1.0), float("nan")) for c in cs]
-        print(f"| {LABELS[variant]} | {mean_std([s['eval/success'] for s in sums])} | "
+        print(f"| {LABELS[variant]} | {mean_std([s['eval/success'] for s in sums], '.2f')} | "
               f"{', '.join(f'{f:.0f}' for f in first)} | {sums[0]['frames']} | "
-              f"{mean_std([s['wall_seconds'] for s in sums])} |")
+              f"{mean_std([s['wall_seconds'] for s in sums], '.2f')} |")
 
     import matplotlib
 
@@ -79,10 +77,7 @@ def main() -> None:
     ax.set_ylim(-0.05, 1.05)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    args.plot.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.plot, dpi=120)
-    print(f"plot: {args.plot}")
+    save_figure(fig, args.plot)
 
 
 if __name__ == "__main__":

@@ -11,9 +11,10 @@ REINFORCE step with the optimal baseline every 1000 episodes, step size 10 * 0.9
 at most 6000 steps. Hierarchical: epsilon-greedy (0.2) Q-learning over a 20 x 20 tiling chooses
 up to 10 calls of two rotated (and, for the region task, shortened) subtasks, each a Gaussian
 linear policy over 5 x 5 x 10 x 5 tiles with 3 offsets, stepped every 500 of its episodes. The
-default steps the subtasks by 3, gives the top level 3 offset tilings and keeps the subtasks'
-sigma fixed at 1; ``--preset paper`` uses the thesis's 1, 1 and a learned sigma
-(docs/hpg_ship_steering.md, deviations 6 and 7).
+default steps the subtasks by 3, gives the top level 8 offset tilings, keeps the subtasks' sigma
+fixed at 1 and anneals epsilon from 0.2 to 0 over the 20,000 episodes; ``--preset paper`` uses the
+thesis's step 1, one tiling, a learned sigma and a constant epsilon of 0.2
+(docs/hpg_ship_steering.md, deviations 6-8). The Q-learning step size (0.5) is not given in the thesis.
 
 Writes config.json, metrics.csv, summary.json, checkpoint.pt and learning_curve_<task>.png
 into --out (default runs/hpg_ship_steering/<timestamp>).
@@ -69,9 +70,11 @@ class Config:
     flat_max_steps: int = 6000
     # hierarchical learner (thesis 5.1.2, 5.2)
     top_tiles: tuple[int, int] = (20, 20)
-    top_tilings: int = 3  # thesis: 1 (deviation 6 in docs/hpg_ship_steering.md)
+    top_tilings: int = 8  # thesis: 1 (deviation 6 in docs/hpg_ship_steering.md)
     epsilon: float = 0.2
-    q_lr: float = 0.2
+    epsilon_final: float = 0.0  # annealed linearly from `epsilon` over `epsilon_decay_episodes`; thesis: 0.2 (deviation 8)
+    epsilon_decay_episodes: int = 20_000
+    q_lr: float = 0.5  # not given in the thesis
     max_calls: int = 10
     low_tiles: tuple[int, int, int, int] = (5, 5, 10, 5)
     low_tilings: int = 3
@@ -89,9 +92,10 @@ PRESETS = {
     "default": {},
     "smoke": dict(episodes=200, window=100, eval_every=0, eval_episodes=100, flat_max_steps=600,
                   low_max_steps=200, low_batch=50),
-    # The thesis's settings: the default differs only in the subtasks' step size, the top-level
-    # offset tilings (docs/hpg_ship_steering.md, deviation 6) and the subtasks' fixed sigma (deviation 7).
-    "paper": dict(low_lr=1.0, top_tilings=1, low_learn_std=True),
+    # The thesis's settings: the default differs in the subtasks' step size, the top-level offset
+    # tilings (docs/hpg_ship_steering.md, deviation 6), the subtasks' fixed sigma (deviation 7) and
+    # the annealed epsilon (deviation 8).
+    "paper": dict(low_lr=1.0, top_tilings=1, low_learn_std=True, epsilon_final=0.2),
 }
 
 
@@ -111,6 +115,12 @@ def make_learner(cfg: Config, task: str, learner: str, generator: torch.Generato
         low_tiles=cfg.low_tiles,
         low_tilings=cfg.low_tilings, low_batch=cfg.low_batch, low_lr=cfg.low_lr,
         low_max_steps=cfg.low_max_steps, init_std=cfg.init_std, learn_std=cfg.low_learn_std, generator=generator)
+
+
+def annealed_epsilon(cfg: Config, episodes: int) -> float:
+    """The top level's epsilon after ``episodes`` training episodes: linear from ``epsilon`` to ``epsilon_final``."""
+    progress = min(episodes / max(cfg.epsilon_decay_episodes, 1), 1.0)
+    return cfg.epsilon + progress * (cfg.epsilon_final - cfg.epsilon)
 
 
 def evaluate(agent, n: int, seed: int) -> dict[str, float]:
@@ -157,7 +167,11 @@ def main(cfg: Config) -> dict:
             start_round, wall = int(ckpt["round"]), float(ckpt["wall"])
         for r in range(start_round, rounds):
             t0 = time.perf_counter()
+            if learner == "hierarchical":
+                agent.q.epsilon = annealed_epsilon(cfg, r * cfg.window)
             stats = agent.run(cfg.window)
+            if learner == "hierarchical":
+                stats["epsilon"] = agent.q.epsilon
             metrics = {f"train/{name}/{k}": v for k, v in stats.items()}
             last = r == rounds - 1
             if last or (cfg.eval_every and (r + 1) % cfg.eval_every == 0):

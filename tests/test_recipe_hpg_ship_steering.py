@@ -67,9 +67,21 @@ def test_bad_config_is_rejected():
 
 
 def test_presets_default_vs_paper():
-    """The default's deviations 6-7 (docs/hpg_ship_steering.md); --preset paper is the thesis's settings."""
+    """The default's deviations 6-8 (docs/hpg_ship_steering.md); --preset paper is the thesis's settings."""
     default, paper = recipe.parse_config([]), recipe.parse_config(["--preset", "paper"])
-    assert (default.low_lr, default.top_tilings, default.low_learn_std) == (3.0, 3, False)
-    assert (paper.low_lr, paper.top_tilings, paper.low_learn_std) == (1.0, 1, True)
+    assert (default.low_lr, default.top_tilings, default.low_learn_std, default.epsilon_final) == (3.0, 8, False, 0.0)
+    assert (paper.low_lr, paper.top_tilings, paper.low_learn_std, paper.epsilon_final) == (1.0, 1, True, 0.2)
+    assert default.q_lr == paper.q_lr == 0.5  # not given in the thesis
     assert default.learn_std and paper.learn_std  # the flat learner learns sigma in both
     assert (paper.epsilon, paper.max_calls, paper.low_batch, paper.low_tilings) == (0.2, 10, 500, 3)
+
+
+def test_epsilon_is_annealed_linearly_and_logged(tmp_path):
+    cfg = recipe.parse_config(["--epsilon", "0.2", "--epsilon-final", "0.05", "--epsilon-decay-episodes", "10000"])
+    assert [round(recipe.annealed_epsilon(cfg, e), 6) for e in (0, 5000, 10_000, 20_000)] == [0.2, 0.125, 0.05, 0.05]
+    constant = recipe.parse_config(["--epsilon", "0.2", "--epsilon-final", "0.2"])
+    assert recipe.annealed_epsilon(constant, 15_000) == pytest.approx(0.2)
+    recipe.main(tiny(tmp_path / "run", tasks=("gate",), learners=("hierarchical",), epsilon=0.3,
+                     epsilon_final=0.1, epsilon_decay_episodes=30))
+    logged = [float(r["train/gate/hierarchical/epsilon"]) for r in rows(tmp_path / "run" / "metrics.csv")]
+    assert logged == pytest.approx([0.3, 0.1])  # rounds start at episodes 0 and 30

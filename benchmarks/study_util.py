@@ -1,0 +1,47 @@
+"""What the multi-run study scripts share: running recipe commands in parallel, mean ± std."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import time
+from pathlib import Path
+
+
+def run_commands(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
+    """Run ``(log, command)`` pairs, ``jobs`` at a time with one thread each; output appended to ``log``."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    todo, running, failed = list(todo), [], []
+    while todo or running:
+        while todo and len(running) < max(jobs, 1):
+            log, cmd = todo.pop(0)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            print(f"start: {' '.join(cmd[1:])}", flush=True)
+            with log.open("a") as f:
+                running.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), log))
+        time.sleep(2)
+        for proc, log in list(running):
+            if proc.poll() is not None:
+                running.remove((proc, log))
+                print(f"{'done' if proc.returncode == 0 else 'FAILED'} (log {log})", flush=True)
+                if proc.returncode:
+                    failed.append(str(log))
+    if failed:
+        raise SystemExit(f"{len(failed)} run(s) failed, see {', '.join(failed)}")
+
+
+def mean_std(xs: list[float], fmt: str = ".3f") -> str:
+    """``"m ± s"`` (sample std; 0 for one value)."""
+    return f"{statistics.mean(xs):{fmt}} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:{fmt}}"
+
+
+def save_figure(fig, path: Path) -> None:
+    """Lay out, write (creating the folder) and close a matplotlib figure, and say where it went."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"plot: {path}")
