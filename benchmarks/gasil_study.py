@@ -4,9 +4,9 @@
     python benchmarks/gasil_study.py --report-only                 # table and plots of what is done
     python benchmarks/gasil_study.py --envs hopper --seeds 0 1 2 -- --total-frames 200000
 
-Runs recipes/gasil_mujoco.py (``--preset paper``: 1M frames; minibatches of 256 unless flags
-after ``--`` say otherwise) for every (env, method, seed) whose summary.json is not yet in
---out, ``--jobs`` at a time, one thread each. A run stopped part-way (the process killed, the
+Runs recipes/gasil_mujoco.py (``--preset paper``: 1M frames; flags after ``--`` are added) for
+every (env, method, seed) whose summary.json is not yet in --out, ``--jobs`` at a time, one
+thread each. A run stopped part-way (the process killed, the
 session over) is continued from its checkpoint.pt with ``--resume`` the next time. Then prints a
 markdown table (final deterministic evaluation, mean +- std over the finished seeds, the ratio
 GASIL / PPO) and writes docs/img/gasil_study_<env>.png (evaluation return vs frames).
@@ -24,7 +24,7 @@ from pathlib import Path
 from study_util import mean_std, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
-STUDY_FLAGS = ["--preset", "paper", "--minibatch-size", "256"]
+STUDY_FLAGS = ["--preset", "paper"]
 COLORS = {"ppo": "tab:blue", "gasil": "tab:orange", "gail": "tab:green"}
 
 
@@ -68,7 +68,7 @@ def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plo
                       if (run_path(out, env, method, s) / "metrics.csv").exists()]
             for i, (x, y) in enumerate(curves):
                 ax.plot(x, y, color=COLORS.get(method), alpha=0.8 if len(curves) == 1 else 0.3, lw=1,
-                        label=f"{method.upper()} ({len(curves)} seeds)" if i == 0 else None)
+                        label=f"{method.upper()} ({len(curves)} seed{'s' * (len(curves) > 1)})" if i == 0 else None)
             if len(curves) > 1:
                 n = min(len(c[0]) for c in curves)
                 ax.plot(curves[0][0][:n], [statistics.mean(c[1][i] for c in curves) for i in range(n)],

@@ -85,7 +85,7 @@ class Config:
     critic_coeff: float = 0.5
     entropy_coeff: float = 0.0
     epochs: int = 10
-    minibatch_size: int = 256  # 80 Adam steps per 2048 frames (64 in the paper preset)
+    minibatch_size: int = 256  # 80 Adam steps per 2048 frames (common MuJoCo PPO settings: 64)
     reward_scale: float = 0.1
     # GASIL / GAIL
     alpha: float = 0.5  # weight of the imitation reward
@@ -108,8 +108,7 @@ PRESETS = {
                   eval_episodes=1, checkpoint_every=1024, obs_norm_steps=200, num_cells=(32, 32),
                   disc_cells=(32, 32), epochs=2, minibatch_size=256, disc_updates=4, demo_episodes=1),
     # The source's budget (1M frames per run); the agent is the same as the default one.
-    "paper": dict(total_frames=1_000_000, eval_every=51_200, checkpoint_every=102_400, eval_episodes=5,
-                  minibatch_size=64),
+    "paper": dict(total_frames=1_000_000, eval_every=51_200, checkpoint_every=102_400, eval_episodes=5),
 }
 
 
