@@ -15,13 +15,12 @@ GASIL / PPO) and writes docs/img/gasil_study_<env>.png (evaluation return vs fra
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import sys
 from pathlib import Path
 
-from study_util import mean_std, run_commands, save_figure
+from study_util import mean_std, metric_curve, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY_FLAGS = ["--preset", "paper"]
@@ -36,12 +35,6 @@ def command(path: Path, env: str, method: str, seed: int, extra: list[str]) -> l
     cmd = [sys.executable, str(ROOT / "recipes" / "gasil_mujoco.py"), *STUDY_FLAGS, "--env", env,
            "--method", method, "--seed", str(seed), "--out", str(path), *extra]
     return cmd + (["--resume"] if (path / "checkpoint.pt").exists() else [])
-
-
-def eval_curve(path: Path) -> tuple[list[float], list[float]]:
-    with (path / "metrics.csv").open() as f:
-        rows = [r for r in csv.DictReader(f) if r.get("eval/return")]
-    return [float(r["frames"]) for r in rows], [float(r["eval/return"]) for r in rows]
 
 
 def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plot_dir: Path) -> None:
@@ -64,7 +57,7 @@ def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plo
                 print(f"| delayed {env} | {method} | {', '.join(map(str, done))} | "
                       f"{' / '.join(f'{x:,.1f}' for x in finals)} | {mean_std(finals, ',.1f')} | {sums[0]['frames']:,} | "
                       f"{statistics.mean(s['wall_seconds'] for s in sums):,.0f} |")
-            curves = [eval_curve(run_path(out, env, method, s)) for s in seeds
+            curves = [metric_curve(run_path(out, env, method, s), "eval/return") for s in seeds
                       if (run_path(out, env, method, s) / "metrics.csv").exists()]
             for i, (x, y) in enumerate(curves):
                 ax.plot(x, y, color=COLORS.get(method), alpha=0.8 if len(curves) == 1 else 0.3, lw=1,

@@ -11,14 +11,13 @@ Run it on an otherwise idle machine: the wall times are part of the table.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import subprocess
 import sys
 from pathlib import Path
 
-from study_util import mean_std, save_figure
+from study_util import mean_std, metric_curve, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = {"hiro": [], "nocorr": ["--no-correction"]}
@@ -31,12 +30,6 @@ def run(out: Path, variant: str, seed: int, extra: list[str]) -> dict:
         subprocess.run([sys.executable, str(ROOT / "recipes" / "hiro_point.py"), "--seed", str(seed),
                         "--out", str(path), *VARIANTS[variant], *extra], check=True)
     return json.loads((path / "summary.json").read_text())
-
-
-def curve(path: Path) -> tuple[list[float], list[float]]:
-    with (path / "metrics.csv").open() as f:
-        rows = [r for r in csv.DictReader(f) if r.get("eval/success")]
-    return [float(r["frames"]) for r in rows], [float(r["eval/success"]) for r in rows]
 
 
 def main() -> None:
@@ -52,7 +45,7 @@ def main() -> None:
     curves = {}
     for variant in VARIANTS:
         sums = [run(args.out, variant, s, args.extra) for s in args.seeds]
-        cs = [curve(args.out / f"{variant}_s{s}") for s in args.seeds]
+        cs = [metric_curve(args.out / f"{variant}_s{s}", "eval/success") for s in args.seeds]
         curves[variant] = cs
         first = [next((x for x, y in zip(*c, strict=True) if y >= 1.0), float("nan")) for c in cs]
         print(f"| {LABELS[variant]} | {mean_std([s['eval/success'] for s in sums], '.2f')} | "

@@ -18,11 +18,9 @@ import statistics
 import sys
 from pathlib import Path
 
-from study_util import mean_std, run_commands, save_figure
+from study_util import mean_std, metric_curve, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from recipes_util import rows  # noqa: E402
 
 LEARNERS = ("flat", "hierarchical")
 TASKS = ("gate", "region")
@@ -63,12 +61,11 @@ def main() -> None:
                   f"{', '.join(f'{v:.3f}' for v in final)} | {mean_std(greedy)} | "
                   f"{', '.join(f'{v:.3f}' for v in greedy)} | {statistics.mean(wall):.0f} |")
             key, x_key = f"train/{task}/{lr}/success", f"train/{task}/{lr}/episodes"
-            curves = [[(float(r[x_key]), float(r[key])) for r in rows(path[lr, s] / "metrics.csv") if r.get(key)]
-                      for s in args.seeds]
-            for c in curves:
-                ax.plot(*zip(*c, strict=True), color=COLORS[lr], alpha=0.25, lw=1)
-            n = min(map(len, curves))
-            ax.plot([c[0] for c in curves[0][:n]], [statistics.mean(c[i][1] for c in curves) for i in range(n)],
+            curves = [metric_curve(path[lr, s], key, x_key) for s in args.seeds]
+            for x, y in curves:
+                ax.plot(x, y, color=COLORS[lr], alpha=0.25, lw=1)
+            n = min(len(x) for x, _ in curves)
+            ax.plot(curves[0][0][:n], [statistics.mean(y[i] for _, y in curves) for i in range(n)],
                     color=COLORS[lr], lw=2, label=f"{lr} (mean of {len(curves)} seeds)")
         ax.set_title(f"{task} task")
         ax.set_xlabel("episodes")

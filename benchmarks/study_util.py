@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 import statistics
 import subprocess
@@ -45,3 +46,10 @@ def save_figure(fig, path: Path) -> None:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     print(f"plot: {path}")
+
+
+def metric_curve(run: Path, key: str, x_key: str = "frames") -> tuple[list[float], list[float]]:
+    """``(x, y)`` of the rows of ``run/metrics.csv`` that logged ``key``."""
+    with (run / "metrics.csv").open() as f:
+        logged = [r for r in csv.DictReader(f) if r.get(key)]
+    return [float(r[x_key]) for r in logged], [float(r[key]) for r in logged]
