@@ -3,7 +3,7 @@
     python benchmarks/compare_runs.py "default s0=runs/gasil_study/hopper_gasil_s0" \
         "centered s0=runs/gasil_study_center/hopper_gasil_s0" --out docs/img/gasil_hopper_variants.png
 
-Each argument is ``LABEL=RUN_DIR``. Prints, per run, the last value of ``--key``, the mean of its
+Each argument is ``LABEL=RUN_DIR`` (split at its last ``=``, so a label may read "K=50"). Prints, per run, the last value of ``--key``, the mean of its
 last 5 values and the run's wall time (summary.json), and draws ``--key`` against frames.
 """
 
@@ -33,7 +33,7 @@ def main() -> None:
     print(f"| run | final {args.key} | mean of the last 5 | wall s |")
     print("|---|---|---|---|")
     for spec in args.runs:
-        label, sep, path = spec.partition("=")
+        label, sep, path = spec.rpartition("=")  # the last "=": labels may hold one ("K=50")
         if not sep:
             raise SystemExit(f"expected LABEL=RUN_DIR, got {spec!r}")
         run = Path(path)

@@ -24,10 +24,10 @@ def test_table_and_plot(tmp_path):
     a = fake_run(tmp_path / "a", [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     b = fake_run(tmp_path / "b", [10.0, 0.0])
     png = tmp_path / "cmp.png"
-    out = subprocess.run([sys.executable, str(SCRIPT), f"A={a}", f"B={b}", "--out", str(png)],
+    out = subprocess.run([sys.executable, str(SCRIPT), f"A={a}", f"B, K=5={b}", "--out", str(png)],
                          capture_output=True, text=True, check=True).stdout
     assert "| A | 6.0 | 4.0 | 12 |" in out  # last 5 of 1..6: 2..6, mean 4
-    assert "| B | 0.0 | 5.0 | 12 |" in out
+    assert "| B, K=5 | 0.0 | 5.0 | 12 |" in out  # a label may hold "="
     assert png.stat().st_size > 0
 
 
