@@ -97,6 +97,8 @@ class Config:
     # gasil: frames of PPO on the env reward alone before the imitation reward is switched on (the
     # buffer and the discriminator learn from the start)
     imitation_start_frames: int = 0
+    # gasil: anneal alpha linearly from --alpha to this value over --total-frames (None: constant alpha)
+    alpha_final: float | None = None
     buffer_episodes: int = 10  # K, good trajectories kept
     return_decay: float = 1.0
     disc_cells: tuple[int, ...] = (64, 64)
@@ -181,6 +183,12 @@ def make_agent(cfg: Config, env, demos: dict | None):
     return make_gail(env, pairs, **disc, **ppo)
 
 
+def annealed_alpha(cfg: Config, frames: int) -> float:
+    """``--alpha`` at frame 0, ``--alpha-final`` at ``--total-frames``, linear in between."""
+    t = min(frames / cfg.total_frames, 1.0)
+    return cfg.alpha + (cfg.alpha_final - cfg.alpha) * t
+
+
 def load_demos(cfg: Config) -> dict | None:
     if cfg.method != "gail":
         return None
@@ -196,6 +204,8 @@ def main(cfg: Config) -> dict:
     if cfg.imitation_start_frames and cfg.method != "gasil" or cfg.imitation_start_frames < 0:
         raise SystemExit("--imitation-start-frames takes a count >= 0 and only with --method gasil "
                          "(gail has no env reward to learn from meanwhile)")
+    if cfg.alpha_final is not None and cfg.method != "gasil":
+        raise SystemExit("--alpha-final anneals GASIL's imitation weight: only with --method gasil")
     torch.set_num_threads(1)
     out = run_dir("gasil_mujoco", cfg.out)
     torch.manual_seed(cfg.seed)
@@ -236,6 +246,9 @@ def main(cfg: Config) -> dict:
                 agent.buffer.decay_returns()
             if len(agent.buffer) > 0:
                 metrics.update(agent.discriminator_updater.step(batch, agent.buffer.sample(n)))
+        if cfg.alpha_final is not None:  # the weight of this batch's imitation reward
+            agent.discriminator_reward.coef = annealed_alpha(cfg, frames)
+            metrics["train/alpha"] = agent.discriminator_reward.coef
         agent.shape_reward(batch, imitate=frames - n >= cfg.imitation_start_frames)
         metrics.update(ppo_update(agent, batch, epochs=cfg.epochs, minibatch_size=cfg.minibatch_size))
         if agent.discriminator_reward is not None:

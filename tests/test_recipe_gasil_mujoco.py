@@ -104,3 +104,17 @@ def test_bad_imitation_start_is_rejected(tmp_path, overrides):
     with pytest.raises(SystemExit, match="--imitation-start-frames"):
         recipe.main(tiny(tmp_path / "bad", **overrides))
     assert not (tmp_path / "bad").exists()  # refused before the run folder is made
+
+
+def test_alpha_final_anneals_the_imitation_weight(tmp_path):
+    """--alpha-final: alpha falls linearly from --alpha to it over --total-frames; logged per batch."""
+    out = tmp_path / "anneal"
+    recipe.main(tiny(out, env="hopper", total_frames=1536, alpha=0.5, alpha_final=0.0))
+    alphas = [float(r["train/alpha"]) for r in rows(out / "metrics.csv")]
+    assert alphas == pytest.approx([0.5 * 2 / 3, 0.5 / 3, 0.0])  # after 512, 1024, 1536 of 1536 frames
+
+
+def test_alpha_final_is_refused_outside_gasil(tmp_path):
+    with pytest.raises(SystemExit, match="--alpha-final"):
+        recipe.main(tiny(tmp_path / "bad", method="ppo", alpha_final=0.0))
+    assert not (tmp_path / "bad").exists()
