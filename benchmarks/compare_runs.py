@@ -3,8 +3,9 @@
     python benchmarks/compare_runs.py "default s0=runs/gasil_study/hopper_gasil_s0" \
         "centered s0=runs/gasil_study_center/hopper_gasil_s0" --out docs/img/gasil_hopper_variants.png
 
-Each argument is ``LABEL=RUN_DIR`` (split at its last ``=``, so a label may read "K=50"). Prints, per run, the last value of ``--key``, the mean of its
-last 5 values and the run's wall time (summary.json), and draws ``--key`` against frames.
+Each argument is ``LABEL=RUN_DIR`` (split at its last ``=``, so a label may read "K=50"). Prints,
+per run, the last value of ``--key``, the mean of its last 5 values and the run's wall time
+(summary.json), and draws ``--key`` against frames with the recipes' ``plot_curves``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ import json
 import statistics
 from pathlib import Path
 
-from study_util import metric_curve, save_figure
+from study_util import metric_curve
+
+from torchrl_hrl.plotting import plot_curves
 
 
 def main() -> None:
@@ -24,12 +27,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="the plot (png)")
     parser.add_argument("--title", default="")
     args = parser.parse_args()
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    curves = {}
     print(f"| run | final {args.key} | mean of the last 5 | wall s |")
     print("|---|---|---|---|")
     for spec in args.runs:
@@ -43,13 +41,10 @@ def main() -> None:
         summary = run / "summary.json"
         wall = json.loads(summary.read_text())["wall_seconds"] if summary.exists() else float("nan")
         print(f"| {label} | {y[-1]:,.1f} | {statistics.mean(y[-5:]):,.1f} | {wall:,.0f} |")
-        ax.plot(x, y, lw=1.2, label=label)
-    ax.set_xlabel("frames")
-    ax.set_ylabel(args.key)
-    ax.set_title(args.title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    save_figure(fig, args.out)
+        curves[label] = (x, y)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    plot_curves(args.out, curves, ylabel=args.key, title=args.title)
+    print(f"plot: {args.out}")
 
 
 if __name__ == "__main__":

@@ -201,7 +201,7 @@ def load_demos(cfg: Config) -> dict | None:
 
 
 def main(cfg: Config) -> dict:
-    if cfg.imitation_start_frames and cfg.method != "gasil" or cfg.imitation_start_frames < 0:
+    if (cfg.imitation_start_frames and cfg.method != "gasil") or cfg.imitation_start_frames < 0:
         raise SystemExit("--imitation-start-frames takes a count >= 0 and only with --method gasil "
                          "(gail has no env reward to learn from meanwhile)")
     if cfg.alpha_final is not None and cfg.method != "gasil":
