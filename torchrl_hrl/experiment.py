@@ -1,21 +1,25 @@
-"""What every recipe writes: run folder, config.json, metrics.csv, checkpoints, summary.json.
+"""What every recipe reads and writes: its CLI config, run folder, config.json, metrics.csv,
+checkpoints and summary.json.
 
-Kept in one place so that each recipe stays a readable training loop (DESIGN.md,
-principles 5-7).
+Kept in one place so that each recipe stays a readable script, and so that every recipe refuses
+bad input the same way: one line naming the problem, a non-zero exit, nothing of an existing run
+changed.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import importlib.util
 import json
 import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
+from tensordict import TensorDict
 
 
 def run_dir(recipe: str, out: str | None) -> Path:
@@ -25,9 +29,23 @@ def run_dir(recipe: str, out: str | None) -> Path:
     return path
 
 
+def _preset_arg(argv: list[str], default: str) -> str:
+    """The value of ``--preset X`` or ``--preset=X`` (the last one given wins, as in tyro)."""
+    preset = default
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            preset = argv[i + 1]
+        elif arg.startswith("--preset="):
+            preset = arg.split("=", 1)[1]
+    return preset
+
+
 def parse_preset_config(config_cls: type, presets: Mapping[str, Mapping[str, Any]], argv: list[str],
                         default: str = "default"):
     """A recipe's config from its CLI: ``--preset`` picks the defaults, any other flag overrides them.
+
+    ``--preset smoke`` and ``--preset=smoke`` are the same. A config that subclasses
+    :class:`RunConfig` is checked (:meth:`RunConfig.check`): a bad value exits with one line.
 
     Examples:
         >>> from dataclasses import dataclass
@@ -37,16 +55,66 @@ def parse_preset_config(config_cls: type, presets: Mapping[str, Mapping[str, Any
         ...     frames: int = 100
         >>> parse_preset_config(Config, {"default": {}, "smoke": {"frames": 10}}, ["--preset", "smoke"])
         Config(preset='smoke', frames=10)
-        >>> parse_preset_config(Config, {"default": {}, "smoke": {"frames": 10}}, ["--preset", "smoke", "--frames", "5"])
+        >>> parse_preset_config(Config, {"default": {}, "smoke": {"frames": 10}}, ["--preset=smoke", "--frames", "5"])
         Config(preset='smoke', frames=5)
     """
     import tyro
 
-    preset = argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else default
+    preset = _preset_arg(argv, default)
     if preset not in presets:
         raise SystemExit(f"--preset must be one of {sorted(presets)}, got {preset!r}")
     base = dataclasses.replace(config_cls(), preset=preset, **presets[preset])
-    return tyro.cli(config_cls, default=base, args=argv)
+    cfg = tyro.cli(config_cls, default=base, args=argv)
+    if isinstance(cfg, RunConfig):
+        cfg.check()
+    return cfg
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """The settings every recipe shares; a recipe's ``Config`` subclasses it and adds its own.
+
+    A subclass changes a default by declaring the field again (``total_frames: int = 1_000_000``).
+    """
+
+    preset: str = "default"
+    """Named defaults (``smoke``: under a minute; ``paper``: the source's settings); other flags override them."""
+    out: str | None = None
+    """Run folder (default ``runs/<recipe>/<timestamp>``)."""
+    resume: bool = False
+    """Continue the run in ``--out`` from its checkpoint."""
+    seed: int = 0
+    """Seeds torch, numpy, Python's random and the envs."""
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    """Where metrics go besides metrics.csv (tensorboard and wandb need their packages)."""
+    device: str = "cpu"
+    """Device of the networks and replay buffers (``cpu``, ``cuda``, ``cuda:1``); envs step on the CPU."""
+    threads: int = 1
+    """Torch CPU threads (1 is fastest on a busy 2-core machine: see docs/architecture.md)."""
+    total_frames: int = 100_000
+    """Env frames to collect in all (a resumed run counts the frames before it)."""
+    eval_every: int = 10_000
+    """Evaluate every this many frames (and at the end)."""
+    checkpoint_every: int = 10_000
+    """Write checkpoint.pt every this many frames (and at the end, and on Ctrl-C / SIGTERM)."""
+
+    def check(self) -> None:
+        """Exit with one line naming the first bad value."""
+        for name in ("total_frames", "eval_every", "checkpoint_every", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise SystemExit(f"error: --{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        try:
+            device = torch.device(self.device)
+        except RuntimeError as err:
+            raise SystemExit(f"error: --device {self.device!r} is not a torch device ({err})") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise SystemExit(f"error: --device {self.device} asked for, but torch sees no CUDA device here")
+        if self.logger != "csv":
+            package = {"tensorboard": "tensorboard", "wandb": "wandb"}[self.logger]
+            if importlib.util.find_spec(package) is None:
+                raise SystemExit(f"error: --logger {self.logger} needs the {package} package: "
+                                 f"pip install 'torchrl_hrl[{self.logger}]'")
 
 
 def write_json(path: Path, data: Mapping[str, Any]) -> None:
@@ -82,6 +150,7 @@ class MetricsWriter:
                  resume_frames: int | None = None):
         self.path = Path(directory) / "metrics.csv"
         self.rows: list[dict[str, float]] = []
+        self.columns: list[str] = ["frames"]
         if resume_frames is not None and self.path.exists():
             with self.path.open() as f:
                 self.rows = [
@@ -89,36 +158,38 @@ class MetricsWriter:
                     for r in csv.DictReader(f)
                     if float(r["frames"]) <= resume_frames
                 ]
+            for r in self.rows:
+                self._add_columns(r)
             self._rewrite()
         self.logger = None
         if logger and logger != "csv":
             from torchrl.record.loggers import get_logger
 
-            self.logger = get_logger(logger, logger_name=str(directory), experiment_name=exp_name)
+            # TensorBoard writes to <logger_name>/<experiment_name>: the run folder's tensorboard/.
+            name = "tensorboard" if logger == "tensorboard" else exp_name
+            self.logger = get_logger(logger, logger_name=str(directory), experiment_name=name)
 
-    def _columns(self) -> list[str]:
-        cols = ["frames"]
-        for r in self.rows:
-            cols += [k for k in r if k not in cols]
-        return cols
+    def _add_columns(self, row: Mapping[str, float]) -> bool:
+        new = [k for k in row if k not in self.columns]
+        self.columns += new
+        return bool(new)
 
     def _rewrite(self) -> None:
         tmp = self.path.with_suffix(".csv.tmp")
         with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self._columns())
+            w = csv.DictWriter(f, fieldnames=self.columns)
             w.writeheader()
             w.writerows(self.rows)
         os.replace(tmp, self.path)
 
     def log(self, metrics: Mapping[str, float], frames: int) -> None:
         row = {"frames": float(frames), **{k: float(v) for k, v in metrics.items()}}
-        new_cols = any(k not in self._columns() for k in row)
         self.rows.append(row)
-        if new_cols or not self.path.exists():
+        if self._add_columns(row) or not self.path.exists():
             self._rewrite()
         else:
             with self.path.open("a", newline="") as f:
-                csv.DictWriter(f, fieldnames=self._columns()).writerow(row)
+                csv.DictWriter(f, fieldnames=self.columns).writerow(row)
         if self.logger is not None:
             for k, v in metrics.items():
                 self.logger.log_scalar(k, float(v), step=frames)
@@ -129,6 +200,10 @@ class MetricsWriter:
         return [p[0] for p in pts], [p[1] for p in pts]
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated or not one of ours; the message names the file."""
+
+
 def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:
     """``torch.save`` to a temporary file, then rename: a crash never leaves half a checkpoint."""
     tmp = Path(str(path) + ".tmp")
@@ -137,15 +212,196 @@ def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``."""
-    if not Path(path).exists():
-        raise FileNotFoundError(f"no checkpoint at {path}: nothing to resume")
-    return torch.load(path, weights_only=True)
+    """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``.
+
+    Raises:
+        CheckpointError: the file is missing, empty, truncated or unreadable (the message names it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}: nothing to resume")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes): it cannot be resumed")
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as err:  # torch raises several kinds for a damaged zip or pickle
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise CheckpointError(f"checkpoint {path} cannot be read ({type(err).__name__}: {reason}): "
+                              "it is truncated or not a torchrl_hrl checkpoint") from None
 
 
-def rng_state() -> dict[str, torch.Tensor]:
-    return {"torch": torch.get_rng_state()}
+def replay_buffer_state(buffer) -> dict[str, Any]:
+    """A TorchRL replay buffer's ``state_dict`` holding only its stored items.
+
+    ``ReplayBuffer.state_dict()`` saves the storage's whole preallocated capacity (a 200k-frame
+    buffer with 10 frames in it saves 200k rows); this keeps the ``len(buffer)`` stored rows and
+    everything else (writer cursor, sampler, transforms) as TorchRL saves it. Load it with
+    :func:`load_replay_buffer_state`.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=2)
+        >>> _ = rb.extend(TensorDict(x=torch.arange(5.0), batch_size=[5]))
+        >>> state = replay_buffer_state(rb)
+        >>> state["rows"], state["stored"]["x"].shape
+        (5, torch.Size([5]))
+        >>> other = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=2)
+        >>> load_replay_buffer_state(other, state)
+        >>> len(other), other.storage[4]["x"].item()
+        (5, 4.0)
+    """
+    state = buffer.state_dict()
+    n = len(buffer)
+    # Plain nested dicts of tensors: torch.load(weights_only=True) reads them back.
+    stored = buffer.storage.get(torch.arange(n)).to_dict() if n else None
+    state["_storage"] = {"initialized": state["_storage"].get("initialized", n > 0),
+                         "_len": state["_storage"].get("_len", n)}
+    return {"buffer": state, "stored": stored, "rows": n}
 
 
-def set_rng_state(state: Mapping[str, torch.Tensor]) -> None:
+def load_replay_buffer_state(buffer, state: Mapping[str, Any]) -> None:
+    """Load what :func:`replay_buffer_state` saved into a buffer built the same way."""
+    full = dict(state["buffer"])
+    n = state["rows"]
+    if n:
+        buffer.storage.set(torch.arange(n), TensorDict(state["stored"], batch_size=[n]))
+        full["_storage"] = {**buffer.storage.state_dict(), "_len": full["_storage"]["_len"]}
+        buffer.load_state_dict(full)
+    else:
+        buffer.empty()
+        buffer.sampler.load_state_dict(full["_sampler"])
+        buffer.writer.load_state_dict(full["_writer"])
+        buffer.transform.load_state_dict(full["_transforms"])
+
+
+def rng_state() -> dict[str, Any]:
+    """torch's, numpy's and Python's random states, as tensors and numbers (``weights_only`` loads them)."""
+    import random
+
+    import numpy as np
+
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, py_gauss = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "gauss": float(gauss)},
+            "python": {"version": version, "internal": torch.tensor(internal, dtype=torch.int64),
+                       "gauss": py_gauss}}
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    import random
+
+    import numpy as np
+
     torch.set_rng_state(state["torch"])
+    if "numpy" in state:
+        n = state["numpy"]
+        np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                             n["gauss"]))
+    if "python" in state:
+        p = state["python"]
+        random.setstate((p["version"], tuple(int(x) for x in p["internal"]), p["gauss"]))
+
+
+def seed_everything(seed: int) -> None:
+    """One seed for torch, numpy and Python's random (the envs are seeded by the recipe)."""
+    import random
+
+    import numpy as np
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+class Run:
+    """One run folder: what a recipe checks, writes and resumes. Build it with :meth:`Run.start`.
+
+    Attributes:
+        dir: the run folder.
+        config: the recipe's config (a :class:`RunConfig` subclass).
+        log: the :class:`MetricsWriter` of ``metrics.csv``.
+        checkpoint_path: ``dir / "checkpoint.pt"``.
+        resume_state: the loaded checkpoint when ``config.resume``, else ``None``.
+    """
+
+    CHECKPOINT = "checkpoint.pt"
+    POLICY = "policy.pt"
+
+    def __init__(self, directory: Path, config: RunConfig, log: MetricsWriter,
+                 resume_state: dict[str, Any] | None):
+        self.dir = directory
+        self.config = config
+        self.log = log
+        self.checkpoint_path = directory / self.CHECKPOINT
+        self.resume_state = resume_state
+
+    @classmethod
+    def start(cls, recipe: str, config: RunConfig, *, exp_name: str | None = None) -> Run:
+        """Check ``--out`` / ``--resume``, make the folder, write config.json, seed, set threads.
+
+        Exits with one line, and changes nothing on disk, when ``--out`` is a file, when
+        ``--resume`` names a folder without a readable checkpoint, or when ``--out`` already holds
+        a run and ``--resume`` is not given.
+        """
+        config.check()
+        path = Path(config.out) if config.out else Path("runs") / recipe / time.strftime("%Y%m%d-%H%M%S")
+        if path.exists() and not path.is_dir():
+            raise SystemExit(f"error: --out {path} is a file, not a run folder")
+        resume_state = None
+        if config.resume:
+            if not path.is_dir():
+                raise SystemExit(f"error: --resume: no run folder at {path}: nothing to resume")
+            try:
+                resume_state = load_checkpoint(path / cls.CHECKPOINT)
+            except CheckpointError as err:
+                raise SystemExit(f"error: --resume: {err}") from None
+        elif any((path / name).exists() for name in (cls.CHECKPOINT, "metrics.csv")):
+            raise SystemExit(f"error: {path} already holds a run (metrics.csv / checkpoint.pt): pass "
+                             "--resume to continue it, or choose another --out")
+        path.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(config.threads)
+        seed_everything(config.seed)
+        write_config(path, config)
+        frames = int(resume_state["loop"]["frames"]) if resume_state is not None else None
+        log = MetricsWriter(path, logger=config.logger, exp_name=exp_name or recipe, resume_frames=frames)
+        print(f"run folder: {path}" + (f" (resuming at {frames} frames)" if frames is not None else ""),
+              flush=True)
+        return cls(path, config, log, resume_state)
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.config.device)
+
+    def restore(self, agent) -> dict[str, Any]:
+        """Load the checkpoint into ``agent`` (anything with ``load_state_dict``) and the RNGs.
+
+        Returns the checkpoint's ``"loop"`` entry (frames, wall seconds, ...), or ``{}`` when the run
+        does not resume.
+        """
+        if self.resume_state is None:
+            return {}
+        agent.load_state_dict(self.resume_state["agent"])
+        set_rng_state(self.resume_state["rng"])
+        return dict(self.resume_state["loop"])
+
+    def save(self, agent, loop: Mapping[str, Any]) -> None:
+        """Write checkpoint.pt (agent, loop counters, RNGs) atomically."""
+        save_checkpoint(self.checkpoint_path, {"agent": agent.state_dict(), "loop": dict(loop),
+                                               "rng": rng_state()})
+
+    def save_policy(self, policy: torch.nn.Module) -> Path:
+        """Write the acting modules' parameters alone to ``policy.pt`` beside the checkpoint."""
+        path = self.dir / self.POLICY
+        save_checkpoint(path, {"policy": policy.state_dict()})
+        return path
+
+    def finish(self, summary: Mapping[str, Any]) -> dict[str, Any]:
+        """Write summary.json: ``summary`` plus the seed and preset; print it."""
+        out = {**summary, "seed": self.config.seed, "preset": self.config.preset}
+        write_json(self.dir / "summary.json", out)
+        print(f"summary: {out}\nwritten to {self.dir}")
+        return out
