@@ -59,11 +59,11 @@ def test_low_level_alone_learns_to_reach_nearby_subgoals():
     assert after >= 0.9, (before, after)
 
 
-def test_hiro_reaches_the_far_target():
+def test_hiro_reaches_the_far_target(tmp_path):
     """Full HIRO, default preset (24k frames, about a minute on 2 cores): success >= 0.8 over
     20 deterministic evaluation episodes at the far target (8, 8)."""
     recipe = load_recipe("hiro_point")
-    cfg = recipe.parse_config(["--out", "/tmp/pytest-hiro-point-default", "--seed", "0"])
+    cfg = recipe.parse_config(["--out", str(tmp_path / "run"), "--seed", "0"])
     assert cfg.eval_episodes >= 20
     summary = recipe.main(cfg)
     assert summary["frames"] <= 24_000
@@ -71,11 +71,11 @@ def test_hiro_reaches_the_far_target():
 
 
 @pytest.mark.slow
-def test_hiro_solves_the_u_maze():
+def test_hiro_solves_the_u_maze(tmp_path):
     """HIRO's AntMaze layout at half scale with the point (about 6 minutes on 2 idle cores; run
     with `make test ARGS="-m slow"`). Seed 0 reached success 1.0 from 80k frames on."""
     recipe = load_recipe("hiro_point")
     cfg = recipe.parse_config(["--maze", "u", "--total-frames", "150000", "--eval-every", "10000",
-                               "--out", "/tmp/pytest-hiro-point-umaze", "--seed", "0"])
+                               "--out", str(tmp_path / "run"), "--seed", "0"])
     summary = recipe.main(cfg)
     assert summary["eval/success"] >= 0.8, summary
