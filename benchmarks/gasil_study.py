@@ -7,7 +7,8 @@
 Runs recipes/gasil_mujoco.py (``--preset paper``: 1M frames; flags after ``--`` are added) for
 every (env, method, seed) whose summary.json is not yet in --out, ``--jobs`` at a time, one
 thread each. A run stopped part-way (the process killed, the
-session over) is continued from its checkpoint.pt with ``--resume`` the next time. Then prints a
+session over) is continued from its checkpoint.pt with ``--resume`` the next time; one stopped
+before its first checkpoint holds nothing to resume and starts over. Then prints a
 markdown table (final deterministic evaluation, mean +- std over the finished seeds, the ratio
 GASIL / PPO) and writes docs/img/gasil_study_<env>.png (evaluation return vs frames).
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 from pathlib import Path
@@ -35,6 +37,12 @@ def command(path: Path, env: str, method: str, seed: int, extra: list[str]) -> l
     cmd = [sys.executable, str(ROOT / "recipes" / "gasil_mujoco.py"), *STUDY_FLAGS, "--env", env,
            "--method", method, "--seed", str(seed), "--out", str(path), *extra]
     return cmd + (["--resume"] if (path / "checkpoint.pt").exists() else [])
+
+
+def clear_unresumable(path: Path) -> None:
+    """Remove a run folder without a checkpoint: the recipe refuses to write over its metrics.csv."""
+    if path.is_dir() and not (path / "checkpoint.pt").exists():
+        shutil.rmtree(path)
 
 
 def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plot_dir: Path) -> None:
@@ -90,9 +98,12 @@ def main() -> None:
     extra = args.extra[1:] if args.extra[:1] == ["--"] else args.extra
     if not args.report_only:
         # seed-major order, so that a study cut short has whole seeds of every (env, method)
-        todo = [(run_path(args.out, e, m, s).with_suffix(".log"), command(run_path(args.out, e, m, s), e, m, s, extra))
-                for s in args.seeds for e in args.envs for m in args.methods
+        runs = [(e, m, s) for s in args.seeds for e in args.envs for m in args.methods
                 if not (run_path(args.out, e, m, s) / "summary.json").exists()]
+        for e, m, s in runs:
+            clear_unresumable(run_path(args.out, e, m, s))
+        todo = [(run_path(args.out, e, m, s).with_suffix(".log"),
+                 command(run_path(args.out, e, m, s), e, m, s, extra)) for e, m, s in runs]
         run_commands(todo, args.jobs)
     report(args.out, args.envs, args.methods, args.seeds, args.plot_dir)
 

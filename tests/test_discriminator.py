@@ -77,7 +77,8 @@ def test_nested_per_agent_keys_are_flattened_into_the_batch():
     m = upd.step(data, data.clone())
     assert 0.0 <= m["train/d_accuracy"] <= 1.0
     out = disc(data.clone())
-    assert out["d_logits"].shape == (8, 4, 1)
+    assert out["agents", "d_logits"].shape == (8, 4, 1)  # the output follows the input's group
+    assert disc.out_keys == [("agents", "d_logits"), ("agents", "d_logit")]
 
 
 def test_same_seed_same_discriminator():

@@ -118,3 +118,31 @@ def test_alpha_final_is_refused_outside_gasil(tmp_path):
     with pytest.raises(SystemExit, match="--alpha-final"):
         recipe.main(tiny(tmp_path / "bad", method="ppo", alpha_final=0.0))
     assert not (tmp_path / "bad").exists()
+
+
+def test_checkpoint_holds_the_normaliser_that_a_resume_reuses(tmp_path):
+    """The resumed run scales observations as the first did (not by statistics of its own)."""
+    out = tmp_path / "run"
+    recipe.main(tiny(out, method="ppo", env="hopper", total_frames=512))
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    norm = ckpt["agent"]["norm"]
+    assert norm["loc"].shape == norm["scale"].shape == (11,)  # Hopper's observation
+    policy = torch.load(out / "policy.pt", weights_only=True)["policy"]
+    assert any(k.endswith("log_std") for k in policy)  # the actor alone, without the recipe
+    # Other normaliser settings on resume: fresh statistics would differ from the saved ones.
+    recipe.main(tiny(out, method="ppo", env="hopper", total_frames=1024, obs_norm_steps=60,
+                     resume=True))
+    demos = torch.load(out / "demos.pt", weights_only=True)
+    assert torch.equal(demos["norm"]["loc"], norm["loc"])
+    assert torch.equal(demos["norm"]["scale"], norm["scale"])
+
+
+def test_device_places_the_agent(tmp_path):
+    cfg = tiny(tmp_path / "dev", device="cpu")
+    env = recipe.make_env(cfg, num_envs=2)
+    agent = recipe.make_agent(cfg, env, None, torch.device(cfg.device))
+    assert agent.ppo.device == torch.device("cpu")
+    assert agent.imitation.discriminator.device == torch.device("cpu")
+    assert agent.imitation.demonstrations.device == torch.device("cpu")
+    with pytest.raises(SystemExit, match="--device"):
+        tiny(tmp_path / "bad", device="gpu0")

@@ -91,6 +91,24 @@ def test_return_decay_lets_newer_episodes_displace_old_ones():
     assert neg.returns() == [1.0, -6.0]  # every return decreases, whatever its sign
 
 
+def test_update_is_extend_then_decay():
+    buf = TopKTrajectoryBuffer(2, max_episode_length=3, return_decay=0.5)
+    buf.update(episodes_frames([10.0, 4.0], [2, 1]))
+    assert buf.returns() == [5.0, 2.0]
+    buf.update(episodes_frames([3.0], [1], first_id=2))  # beats the decayed 2, then decays itself
+    assert buf.returns() == [2.5, 1.5]
+    assert set(buf.sample(50)["observation"].unique().tolist()) == {0.0, 2.0}
+
+
+def test_decayed_ranks_survive_a_checkpoint():
+    buf = TopKTrajectoryBuffer(1, max_episode_length=3, return_decay=0.5)
+    buf.update(episodes_frames([10.0], [2]))
+    other = TopKTrajectoryBuffer(1, max_episode_length=3, return_decay=0.5)
+    other.load_state_dict(buf.state_dict())
+    other.extend(episodes_frames([6.0], [2], first_id=1))  # beats the decayed 5, not the 10
+    assert other.returns() == [6.0]
+
+
 def test_no_decay_by_default():
     buf = TopKTrajectoryBuffer(2, max_episode_length=3)
     buf.extend(episodes_frames([3.0, 4.0], [1, 2]))

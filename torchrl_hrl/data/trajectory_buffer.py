@@ -6,7 +6,6 @@ https://arxiv.org/abs/1812.00950, Algorithm 1 ("update good trajectory buffer B 
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Sequence
 
@@ -20,18 +19,6 @@ from torchrl_hrl._checks import check_key, check_positive_int
 __all__ = ["TopKTrajectoryBuffer"]
 
 
-class _DecayableMaxValueWriter(TensorDictMaxValueWriter):
-    """TensorDictMaxValueWriter whose stored ranks can be rescaled in place (one heap for both)."""
-
-    def rescale_ranks(self, new_ranks: dict[int, float]) -> None:
-        self._current_top_values = [(new_ranks.get(i, r), i) for r, i in self._current_top_values]
-        heapq.heapify(self._current_top_values)
-
-    def ranks(self) -> dict[int, float]:
-        """``{storage index: rank}`` of the stored items."""
-        return {i: r for r, i in self._current_top_values}
-
-
 class TopKTrajectoryBuffer:
     """Keeps the ``capacity`` best complete episodes by return; samples pairs from them.
 
@@ -42,13 +29,20 @@ class TopKTrajectoryBuffer:
 
     :meth:`extend` takes collector output, ``[T]`` or ``[N, T]`` (time last), cuts it into
     episodes at ``("next", done_key)`` and keeps the unfinished tail of each of the ``N`` rows until
-    a later call completes it, so episodes cut by a collector batch are not lost. The return is the
-    sum of ``("next", reward_key)`` over the episode (with
-    :class:`~torchrl_hrl.transforms.delayed_reward.DelayedReward` that sum equals the undelayed one).
+    a later call completes it, so episodes cut by a collector batch are not lost.
+
+    The return that ranks an episode is the sum over its steps of ``("next", reward_key)``
+    (with :class:`~torchrl_hrl.transforms.delayed_reward.DelayedReward` that sum equals the
+    undelayed one). It must be one number per step: a team reward at the root (``"reward"``,
+    ``[T, 1]``), or, for per-agent data, one agent's reward under its group
+    (``reward_key=(group, "reward")`` of shape ``[T, n_agents, 1]`` with ``agent_index=i``). A
+    reward with several entries per step and no ``agent_index`` is refused rather than summed
+    over the agents.
 
     With ``return_decay = gamma < 1``, :meth:`decay_returns` lowers every stored return by
     ``(1 - gamma) |R|`` (``gamma R`` for positive returns, so the decay works whatever the sign),
-    so that old episodes can be displaced by newer, slightly worse ones.
+    so that old episodes can be displaced by newer, slightly worse ones. :meth:`update` is one
+    iteration's buffer update (GASIL's Algorithm 1): :meth:`extend`, then :meth:`decay_returns`.
 
     Args:
         capacity (int): ``K``, the number of episodes kept.
@@ -58,9 +52,12 @@ class TopKTrajectoryBuffer:
         keys (sequence of NestedKey, optional): the per-step entries kept and returned by
             :meth:`sample`. Defaults to ``("observation", "action")``.
         reward_key (NestedKey, optional): under ``"next"``. Defaults to ``"reward"``.
+        agent_index (int, optional): with a per-agent ``reward_key`` (``[T, n_agents, 1]``),
+            the agent whose return ranks the episodes. Defaults to ``None`` (one reward per step).
         done_key (NestedKey, optional): under ``"next"``. Defaults to ``"done"``.
         return_decay (float, optional): ``gamma`` in ``(0, 1]``. Defaults to ``1.0`` (no decay).
         generator (torch.Generator, optional): for :meth:`sample`; the global RNG by default.
+        device (torch.device, optional): where the kept episodes are stored. Defaults to the CPU.
 
     Examples:
         >>> import torch
@@ -75,6 +72,18 @@ class TopKTrajectoryBuffer:
         [15.0, 2.0]
         >>> sorted(buf.sample(100)["observation"].unique().tolist())  # pairs from the two kept episodes
         [0.0, 1.0, 2.0, 3.0, 4.0]
+
+        Per-agent data, ranked by agent 1's return:
+
+        >>> reward = torch.tensor([[1.0, 0], [0, 2], [5, 0], [0, 1]]).unsqueeze(-1)  # [T, 2, 1]
+        >>> done = torch.tensor([False, True, False, True]).unsqueeze(-1)
+        >>> frames = TensorDict({("agents", "observation"): torch.zeros(4, 2, 3),
+        ...     ("next", "agents", "reward"): reward, ("next", "done"): done}, batch_size=[4])
+        >>> buf = TopKTrajectoryBuffer(1, 4, keys=[("agents", "observation")],
+        ...                            reward_key=("agents", "reward"), agent_index=1)
+        >>> buf.extend(frames)  # agent 1 earned 2 in the first episode, 1 in the second
+        >>> buf.returns()
+        [2.0]
     """
 
     def __init__(
@@ -84,9 +93,11 @@ class TopKTrajectoryBuffer:
         *,
         keys: Sequence[NestedKey] = ("observation", "action"),
         reward_key: NestedKey = "reward",
+        agent_index: int | None = None,
         done_key: NestedKey = "done",
         return_decay: float = 1.0,
         generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
     ):
         self.capacity = check_positive_int(capacity, "capacity")
         self.max_episode_length = check_positive_int(max_episode_length, "max_episode_length")
@@ -96,6 +107,11 @@ class TopKTrajectoryBuffer:
         if not self.keys:
             raise ValueError("keys must name at least one per-step entry")
         self.reward_key = ("next", *_as_tuple(check_key(reward_key, "reward_key")))
+        if agent_index is not None and (
+            isinstance(agent_index, bool) or not isinstance(agent_index, int) or agent_index < 0
+        ):
+            raise ValueError(f"agent_index must be None or an int >= 0, got {agent_index!r}")
+        self.agent_index = agent_index
         self.done_key = ("next", *_as_tuple(check_key(done_key, "done_key")))
         if isinstance(return_decay, bool) or not isinstance(return_decay, (int, float)) or not (
             math.isfinite(return_decay) and 0.0 < return_decay <= 1.0
@@ -103,8 +119,11 @@ class TopKTrajectoryBuffer:
             raise ValueError(f"return_decay must be in (0, 1], got {return_decay!r}")
         self.return_decay = float(return_decay)
         self.generator = generator
-        self._writer = _DecayableMaxValueWriter(rank_key="episode_return")
-        self._rb = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity), writer=self._writer)
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self._rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(self.capacity, device=self.device),
+            writer=TensorDictMaxValueWriter(rank_key="episode_return"),
+        )
         self._pending: dict[int, TensorDictBase] = {}
         self.episodes_seen = 0
 
@@ -143,15 +162,39 @@ class TopKTrajectoryBuffer:
         padded = []
         for ep in episodes:
             n = ep.shape[0]
-            ret = ep.get(self.reward_key).sum().reshape(())
+            ret = self._episode_return(ep.get(self.reward_key))
             steps = ep.select(*self.keys)
             pad = steps[:1].expand(L - n).clone().zero_() if n < L else None
             steps = torch.cat([steps, pad], 0) if pad is not None else steps
-            mask = torch.arange(L) < n
+            mask = torch.arange(L, device=steps.device) < n
             padded.append(TensorDict(steps=steps, mask=mask, episode_return=ret.float(),
                                      length=torch.tensor(n), batch_size=[]))
         self.episodes_seen += len(padded)
         self._rb.extend(torch.stack(padded))
+
+    def _episode_return(self, reward: torch.Tensor) -> torch.Tensor:
+        """The sum over the steps of one reward per step (one agent's, with ``agent_index``)."""
+        if self.agent_index is not None:
+            if reward.ndim < 3 or not self.agent_index < reward.shape[-2]:
+                raise ValueError(
+                    f"agent_index={self.agent_index} needs a per-agent reward "
+                    f"{self.reward_key[1:]!r} of shape [T, n_agents, 1] with more than "
+                    f"{self.agent_index} agents, got {tuple(reward.shape)}"
+                )
+            reward = reward[..., self.agent_index, :]
+        per_step = reward.reshape(reward.shape[0], -1)
+        if per_step.shape[1] != 1:
+            raise ValueError(
+                f"the reward {self.reward_key[1:]!r} has {per_step.shape[1]} entries per step "
+                f"(shape {tuple(reward.shape)}): rank by a team reward at the root, or pass "
+                f"agent_index to rank by one agent's return"
+            )
+        return per_step.sum().reshape(())
+
+    def update(self, frames: TensorDictBase) -> None:
+        """One iteration's update of the buffer: :meth:`extend`, then :meth:`decay_returns`."""
+        self.extend(frames)
+        self.decay_returns()
 
     def clear_pending(self) -> None:
         """Drop the unfinished episode tails (e.g. when the envs restart, as after a resume)."""
@@ -161,12 +204,13 @@ class TopKTrajectoryBuffer:
         """``R <- R - (1 - return_decay) |R|`` for every stored episode (no-op when ``return_decay == 1``)."""
         if self.return_decay == 1.0 or len(self) == 0:
             return
-        storage = self._rb.storage
-        idx = torch.tensor(sorted(self._writer.ranks()))
-        ret = storage[idx].get("episode_return")
-        new = ret - (1.0 - self.return_decay) * ret.abs()
-        storage.set(idx, storage[idx].set("episode_return", new))
-        self._writer.rescale_ranks(dict(zip(idx.tolist(), new.tolist(), strict=True)))
+        episodes = self.episodes()
+        ret = episodes.get("episode_return")
+        episodes.set("episode_return", ret - (1.0 - self.return_decay) * ret.abs())
+        # The writer ranks by the returns it saw when the episodes were written: write them
+        # again, in storage order, so that each keeps its slot and is ranked by its new return.
+        self._rb.empty()
+        self._rb.extend(episodes)
 
     # ---------------------------------------------------------------- reading
     def __len__(self) -> int:
@@ -174,7 +218,9 @@ class TopKTrajectoryBuffer:
 
     def returns(self) -> list[float]:
         """The stored returns, best first."""
-        return sorted(self._writer.ranks().values(), reverse=True)
+        if len(self) == 0:
+            return []
+        return sorted(self.episodes().get("episode_return").tolist(), reverse=True)
 
     def episodes(self) -> TensorDictBase:
         """The stored episodes ``[n, max_episode_length]`` (entries ``steps``, ``mask``, ``episode_return``)."""
@@ -204,12 +250,11 @@ class TopKTrajectoryBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         self._rb.empty()
-        self._writer._empty()
         self._pending = {int(k): _td_load(v) for k, v in state["pending"].items()}
         if "episodes" in state:
             eps = _td_load(state["episodes"])
             eps.get("steps").batch_size = eps.get("mask").shape  # [n, max_episode_length]
-            self._rb.extend(eps)
+            self._rb.extend(eps.to(self.device))
         self.episodes_seen = int(state["episodes_seen"])
 
     def __repr__(self) -> str:
@@ -217,7 +262,7 @@ class TopKTrajectoryBuffer:
 
 
 def _td_state(td: TensorDictBase) -> dict:
-    return {"data": td.to_dict(), "batch_size": torch.tensor(list(td.batch_size))}
+    return {"data": td.to("cpu").to_dict(), "batch_size": torch.tensor(list(td.batch_size))}
 
 
 def _td_load(state: dict) -> TensorDictBase:

@@ -65,7 +65,7 @@ class DiscriminatorReward(Transform):
     """Writes ``("next", out_key) = reward_coef * r + coef * clip(r_imit)`` from a discriminator.
 
     ``r_imit`` is one of :data:`REWARD_FORMS` (see :func:`imitation_reward`), computed from the
-    discriminator's score of the pair ``(s_t, a_t)`` at the root of the tensordict:
+    discriminator's score of each transition's pair ``(s_t, a_t)`` (the entries outside ``"next"``):
 
     * GAIL (pure imitation): ``form="neg_log_policy_prob"``, ``reward_coef=0``;
     * GASIL's shaping ``r - alpha log D_p``: ``form="neg_log_policy_prob"``, ``coef=alpha``;
@@ -80,8 +80,15 @@ class DiscriminatorReward(Transform):
     sample or a collected batch (GASIL recomputes it after each discriminator update). With
     ``out_key`` equal to ``reward_key`` the env's reward is replaced in place; otherwise the
     shaped reward is a new entry registered in the observation spec (``env.reward_key`` stays the
-    task reward; point the value estimator's ``reward`` key at ``out_key``). Keys may be nested,
-    e.g. ``(group, "observation")`` with one discriminator score per agent.
+    task reward; point the value estimator's ``reward`` key at ``out_key``).
+
+    Per-agent data: with a discriminator over a group's entries (``(group, "observation")`` of
+    shape ``[*B, n_agents, obs_dim]``, one score per agent; see
+    :class:`~torchrl_hrl.modules.discriminator.Discriminator` for a network per agent or one
+    shared with an agent index), the default ``reward_key`` and ``out_key`` are in the same group,
+    ``(group, "reward")`` and ``(group, "shaped_reward")``. A team reward at the root (shape
+    ``[*B, 1]``) is given to every agent: ``reward_key="reward"`` with a per-agent score writes
+    ``[*B, n_agents, 1]`` under ``out_key``. Keys passed explicitly are used as given.
 
     Args:
         discriminator (TensorDictModuleBase): reads its ``in_keys`` and writes a logit
@@ -99,17 +106,20 @@ class DiscriminatorReward(Transform):
             ``logit_key`` attribute when it has one. When ``None`` the probability is read instead.
         probability_key (NestedKey, optional): the probability entry, used without a logit.
             Defaults to the discriminator's ``out_key`` attribute, else ``"d_logits"``.
-        reward_key (NestedKey, optional): the env reward under ``"next"``. Defaults to ``"reward"``.
-        out_key (NestedKey, optional): the shaped reward under ``"next"``. Defaults to ``"shaped_reward"``.
+        reward_key (NestedKey, optional): the env reward under ``"next"``. Defaults to ``"reward"``
+            in the group of the discriminator's first input key.
+        out_key (NestedKey, optional): the shaped reward under ``"next"``. Defaults to
+            ``"shaped_reward"`` in that group.
         imitation_key (NestedKey, optional): if given, ``r_imit`` (after clipping and centering,
             before ``coef``) is also written under ``"next"``. Defaults to ``None``.
         center (bool, optional): subtract the mean of ``r_imit`` over the batch of transitions
-            passed to :meth:`forward`, so that the imitation reward has no per-step offset. The
-            ``>= 0`` forms are a survival bonus on tasks that end on failure, the ``<= 0`` one a
-            reward for ending early (Kostrikov et al. 2019, https://arxiv.org/abs/1809.02925,
-            call these reward biases); centered, neither remains on average, and on tasks that
-            never end early a per-step constant changes nothing. Batch transforms only: on an
-            env the mean over one step's envs is refused. Defaults to ``False``.
+            passed to :meth:`forward` (for each agent apart, with per-agent scores), so that the
+            imitation reward has no per-step offset. The ``>= 0`` forms are a survival bonus on
+            tasks that end on failure, the ``<= 0`` one a reward for ending early (Kostrikov et
+            al. 2019, https://arxiv.org/abs/1809.02925, call these reward biases); centered,
+            neither remains on average, and on tasks that never end early a per-step constant
+            changes nothing. Batch transforms only: on an env the mean over one step's envs is
+            refused. Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -149,8 +159,8 @@ class DiscriminatorReward(Transform):
         discriminator_output: str = "expert",
         logit_key: NestedKey | None = "__from_discriminator__",
         probability_key: NestedKey | None = None,
-        reward_key: NestedKey = "reward",
-        out_key: NestedKey = "shaped_reward",
+        reward_key: NestedKey | None = None,
+        out_key: NestedKey | None = None,
         imitation_key: NestedKey | None = None,
         center: bool = False,
     ):
@@ -175,13 +185,16 @@ class DiscriminatorReward(Transform):
             logit_key = getattr(discriminator, "logit_key", None)
         if probability_key is None:
             probability_key = getattr(discriminator, "out_key", "d_logits")
-        reward_key = check_key(reward_key, "reward_key")
-        out_key = check_key(out_key, "out_key")
+        group = _group(discriminator.in_keys[0]) if discriminator.in_keys else ()
+        reward_key = (*group, "reward") if reward_key is None else reward_key
+        out_key = (*group, "shaped_reward") if out_key is None else out_key
+        reward_key, out_key = check_key(reward_key, "reward_key"), check_key(out_key, "out_key")
         if imitation_key is not None:
             imitation_key = check_key(imitation_key, "imitation_key")
             if imitation_key in (out_key, reward_key):
                 raise ValueError(f"imitation_key={imitation_key!r} must differ from out_key and reward_key")
-        super().__init__(in_keys=list(discriminator.in_keys), out_keys=[out_key])
+        out_keys = [out_key] if imitation_key is None else [out_key, imitation_key]
+        super().__init__(in_keys=list(discriminator.in_keys), out_keys=out_keys)
         self.discriminator = discriminator
         self.form = form
         self.coef = coef
@@ -212,22 +225,27 @@ class DiscriminatorReward(Transform):
         return z if self.discriminator_output == "expert" else -z
 
     def shaped(self, tensordict: TensorDictBase, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(shaped reward, r_imit)`` for the pairs of ``tensordict`` and the env ``reward``."""
+        """``(shaped reward, r_imit)`` for the pairs of ``tensordict`` and the env ``reward``.
+
+        ``r_imit`` has one entry per discriminator score; the shaped reward has the agent dim if
+        either has it.
+        """
         r_imit = imitation_reward(self.expert_logit(tensordict), self.form)
         if self.clip is not None:
             r_imit = r_imit.clamp(*self.clip)
-        if self.center:
-            r_imit = r_imit - r_imit.mean()
+        if self.center:  # over the transitions, for each agent apart
+            dims = tuple(range(tensordict.batch_dims))
+            r_imit = r_imit - (r_imit.mean(dims, keepdim=True) if dims else r_imit)
         r_imit = r_imit.to(reward.dtype)
-        if r_imit.shape != reward.shape:
-            try:
-                r_imit = r_imit.expand_as(reward)
-            except RuntimeError:
-                raise ValueError(
-                    f"DiscriminatorReward: the discriminator gave shape {tuple(r_imit.shape)}, the reward "
-                    f"{self.reward_key!r} has shape {tuple(reward.shape)}"
-                ) from None
-        return self.reward_coef * reward + self.coef * r_imit, r_imit
+        shape = r_imit.shape if r_imit.ndim > reward.ndim else reward.shape
+        try:
+            shaped = self.reward_coef * _align(reward, shape) + self.coef * _align(r_imit, shape)
+        except RuntimeError:
+            raise ValueError(
+                f"DiscriminatorReward: the discriminator gave shape {tuple(r_imit.shape)}, the "
+                f"reward {self.reward_key!r} has shape {tuple(reward.shape)}"
+            ) from None
+        return shaped, r_imit
 
     def _write(self, source: TensorDictBase, next_td: TensorDictBase) -> None:
         shaped, r_imit = self.shaped(source, next_td.get(self.reward_key))
@@ -250,32 +268,55 @@ class DiscriminatorReward(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # No reward before the first step: zeros shaped like the env reward keep the spec.
-        new = [k for k in self._new_keys() if k not in tensordict_reset.keys(True)]
-        if new:
-            zero = self.parent.full_reward_spec[self.reward_key].zero()
-            for key in new:
-                tensordict_reset.set(key, zero.clone())
+        # No reward before the first step: zeros keep the spec.
+        specs = self._new_specs()
+        for key, spec in specs.items():
+            if key not in tensordict_reset.keys(True):
+                tensordict_reset.set(key, spec.zero())
         return tensordict_reset
 
     # ---------------------------------------------------------------- specs
-    def _new_keys(self) -> list[NestedKey]:
-        keys = [] if self.out_key == self.reward_key else [self.out_key]
-        return keys + ([self.imitation_key] if self.imitation_key is not None else [])
+    def _new_specs(self) -> dict[NestedKey, Unbounded]:
+        """The entries this transform adds to the env, with their specs.
+
+        The imitation reward has one entry per discriminator score: the shape of its first input
+        without the features (``[*B, n_agents]`` for a group's observation), plus a trailing 1.
+        The shaped reward is that shape or the reward's, whichever has the agent dim.
+        """
+        parent = self.parent
+        reward_spec = parent.full_reward_spec
+        if self.reward_key not in reward_spec.keys(True, True):
+            raise ValueError(
+                f"reward_key={self.reward_key!r} is not a reward of the env (rewards: "
+                f"{list(reward_spec.keys(True, True))})"
+            )
+        reward = reward_spec[self.reward_key]
+        observations = parent.full_observation_spec
+        first = self.discriminator.in_keys[0]
+        if first in observations.keys(True, True):
+            score = (*observations[first].shape[:-1], 1)
+        else:
+            score = reward.shape
+        shaped = torch.Size(score if len(score) > len(reward.shape) else reward.shape)
+
+        def spec(shape):
+            return Unbounded(shape=shape, dtype=reward.dtype, device=reward.device)
+
+        specs = {} if self.out_key == self.reward_key else {self.out_key: spec(shaped)}
+        if self.imitation_key is not None:
+            specs[self.imitation_key] = spec(torch.Size(score))
+        return specs
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         parent = self.parent
-        reward_spec = parent.full_reward_spec if parent is not None else None
-        if reward_spec is None or self.reward_key not in reward_spec.keys(True, True):
-            have = [] if reward_spec is None else list(reward_spec.keys(True, True))
-            raise ValueError(f"reward_key={self.reward_key!r} is not a reward of the env (rewards: {have})")
+        if parent is None:
+            raise ValueError("DiscriminatorReward: its specs need the env it transforms")
+        specs = self._new_specs()
         taken = set(parent.done_keys) | (set(parent.reward_keys) - {self.reward_key})
-        for key in self._new_keys():
+        for key, spec in specs.items():
             if key in taken:
                 raise ValueError(f"DiscriminatorReward: {key!r} is one of the env's reward or done keys")
-        leaf = reward_spec[self.reward_key]
-        for key in self._new_keys():
-            observation_spec[key] = Unbounded(shape=leaf.shape, dtype=leaf.dtype, device=leaf.device)
+            observation_spec[key] = spec
         return observation_spec
 
     def __repr__(self) -> str:
@@ -283,6 +324,20 @@ class DiscriminatorReward(Transform):
             f"{type(self).__name__}(form={self.form!r}, coef={self.coef}, reward_coef={self.reward_coef}, "
             f"clip={self.clip}, center={self.center}, reward_key={self.reward_key!r}, out_key={self.out_key!r})"
         )
+
+
+def _group(key: NestedKey) -> tuple:
+    """``(group,)`` for ``(group, "observation")``, ``()`` for a root key."""
+    return tuple(key[:-1]) if isinstance(key, tuple) else ()
+
+
+def _align(value: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """``value`` broadcast to ``shape``; a root ``[*B, 1]`` goes to each agent of ``[*B, n, 1]``."""
+    if value.shape == shape:
+        return value
+    if value.ndim == len(shape) - 1:
+        value = value.unsqueeze(-2)
+    return value.expand(shape)
 
 
 def _finite(value, name: str) -> float:
