@@ -49,7 +49,7 @@ class UniformGoal(nn.Module):
 
 
 def subgoal_metrics(agent, recipe, cfg, random_high, episodes: int, steps: int) -> dict[str, float]:
-    env = agent.wrap_env(recipe.make_torchrl_env(recipe.env_id(cfg), max_episode_steps=steps))
+    env = recipe.env_factory(cfg, agent)(max_episode_steps=steps)
     env.set_seed(cfg.seed + 10_000)
     policy = TensorDictSequential(GoalRefresh(random_high, cfg.c), agent.low_actor)
     intrinsic, progress, distance = [], [], []
@@ -86,9 +86,10 @@ def main() -> None:
     explore = TensorDictSequential(
         GoalRefresh(random_high, cfg.c), agent.low_actor,
         AdditiveGaussianModule(spec=agent.action_spec, sigma_init=cfg.low_sigma, sigma_end=cfg.low_sigma))
-    agent.env.set_seed(cfg.seed)
-    collector = Collector(agent.env, explore, frames_per_batch=cfg.frames_per_batch, total_frames=args.frames,
-                          auto_register_policy_transforms=False)
+    collector = Collector(recipe.env_factory(cfg, agent), explore, frames_per_batch=cfg.frames_per_batch,
+                          total_frames=args.frames, auto_register_policy_transforms=False)
+    collector.set_seed(cfg.seed)
+    collector.reset()  # the collector reset its env when built: start again from the seeded state
 
     def report(frames):
         m = subgoal_metrics(agent, recipe, cfg, random_high, args.episodes, args.steps)

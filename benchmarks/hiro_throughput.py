@@ -7,13 +7,14 @@ In one process, on the same env and agent (HIRO's paper settings):
     forward, one low-level update (sample + TD3 step; one per frame), one high-level update
     with the goal correction (sample + correction + TD3 step; one per c frames);
   * the bound: frames/s if a frame cost exactly the sum of its parts;
-  * the recipe's loop (hiro_training.train) on the same agent, frames/s;
+  * the recipe's loop (torchrl_hrl.training.train with the recipe's step) on the same agent, frames/s;
   * the ratio loop / bound (the target is >= 0.85).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -22,8 +23,7 @@ from pathlib import Path
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_hrl.experiment import MetricsWriter
-from torchrl_hrl.hiro_training import LoopState, train
+from torchrl_hrl.training import LoopState, Run, train
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -56,7 +56,7 @@ def main():
     agent = recipe.build_agent(cfg, info)
 
     # Fill both buffers with real frames so every part runs on real data.
-    env = agent.env
+    env = recipe.env_factory(cfg, agent)()
     with torch.no_grad():
         frames = env.rollout(2_000, agent.policy, break_when_any_done=False)
     agent.extend(frames)
@@ -79,21 +79,21 @@ def main():
     per_frame = t_env + t_policy + t_low * cfg.low_updates_per_frame + t_high / cfg.c
     bound = 1.0 / per_frame
 
-    def loop(frames: int, tmp: Path) -> float:
-        collector = recipe.make_collector(cfg, agent, frames)
+    def loop(frames: int, out: Path) -> float:
+        run_cfg = dataclasses.replace(cfg, out=str(out), total_frames=frames, warmup_frames=0,
+                                      eval_every=10**12, checkpoint_every=10**12)
+        run = Run.start("hiro_throughput", run_cfg)
+        collector = recipe.make_collector(run_cfg, agent)
         t0 = time.perf_counter()
-        train(agent, collector, lambda: ({}, None), MetricsWriter(tmp), LoopState(),
-              total_frames=frames, warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
-              high_updates_per_segment=cfg.high_updates_per_segment, eval_every=10**12,
-              checkpoint_every=10**12, checkpoint_path=tmp / "ckpt.pt", desc="loop")
-        fps = frames / (time.perf_counter() - t0)
-        collector.shutdown()
-        return fps
+        train(collector, agent, recipe.make_step(run_cfg, agent), run=run, state=LoopState(),
+              total_frames=frames, eval_every=run_cfg.eval_every,
+              checkpoint_every=run_cfg.checkpoint_every, desc="loop")
+        return frames / (time.perf_counter() - t0)
 
     with tempfile.TemporaryDirectory() as tmp:
         if a.warmup_frames:
-            loop(a.warmup_frames, Path(tmp))
-        loop_fps = loop(a.frames, Path(tmp))
+            loop(a.warmup_frames, Path(tmp) / "warmup")
+        loop_fps = loop(a.frames, Path(tmp) / "timed")
 
     print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
     print(f"  env step            {t_env * 1e3:7.2f} ms")

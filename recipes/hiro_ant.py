@@ -7,35 +7,33 @@
     python recipes/hiro_ant.py --ray --workers 4        # TorchRL's Ray collector (pip install .[ray])
     python recipes/hiro_ant.py --compile                # torch.compile the update steps
     python recipes/hiro_ant.py --out runs/x --resume    # continue a run from its checkpoint
+    python recipes/hiro_ant.py --device cuda            # nets and replay on GPU, envs on the CPU
 
-Writes config.json, metrics.csv, summary.json, checkpoint.pt, learning_curve.png and
-trajectory.png (top-down, with the subgoals) into --out (default runs/hiro_ant/<timestamp>).
+Writes config.json, metrics.csv (a row per batch), summary.json, checkpoint.pt, policy.pt,
+learning_curve.png and trajectory.png (top-down, with the subgoals) into --out (default
+runs/hiro_ant/<timestamp>).
 """
 
 from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import gymnasium as gym
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_hrl.envs.ant_maze import plot_task
 from torchrl_hrl.envs.torchrl_factory import make_torchrl_env
-from torchrl_hrl.experiment import (
-    MetricsWriter,
-    parse_preset_config,
-    run_dir,
-    write_config,
-    write_json,
-)
-from torchrl_hrl.hiro import make_hiro
-from torchrl_hrl.hiro_training import LoopState, resume, train
+from torchrl_hrl.experiment import parse_preset_config
+from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.plotting import plot_curves
+from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 # Relative goals over the position and joint dims, qpos[:15]: x, y, z, the torso quaternion,
 # then (hip, ankle) for each of the four legs.
@@ -44,38 +42,55 @@ GOAL_BOUND = [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4
 
 
 @dataclass
-class Config:
+class Config(RunConfig):
     preset: Literal["paper", "smoke"] = "paper"
+    """Named defaults (paper: HIRO's settings; smoke: under a minute); other flags override them."""
     env: Literal["AntMaze", "AntPush", "AntFall", "AntGather"] = "AntMaze"
-    out: str | None = None
-    resume: bool = False
-    seed: int = 0
-    logger: str = "csv"  # or tensorboard / wandb (TorchRL loggers)
-    # collection: 0 workers = single process; N = TorchRL multi-process (or Ray with --ray)
-    workers: int = 0
-    ray: bool = False
-    frames_per_batch: int = 100
-    compile: bool = False
-    max_episode_steps: int = 500
-    # budget (HIRO: about 10M steps)
+    """HIRO's Ant task."""
     total_frames: int = 10_000_000
-    warmup_frames: int = 2_500  # HIRO's 5 warm-up episodes of 500 steps
-    low_updates_per_frame: float = 1.0  # the low level updates every step
-    high_updates_per_segment: float = 1.0  # the high level every c steps
+    """Env frames to collect in all (HIRO: about 10M; a resumed run counts the frames before it)."""
     eval_every: int = 50_000
-    eval_episodes: int = 10
+    """Evaluate every this many frames (and at the end)."""
     checkpoint_every: int = 100_000
-    # HIRO's agent
+    """Write checkpoint.pt every this many frames (and at the end, and on Ctrl-C / SIGTERM)."""
+    workers: int = 0
+    """Collection processes: 0 = the training process; N = TorchRL multi-process (--ray: Ray)."""
+    ray: bool = False
+    """Collect with TorchRL's Ray collector (pip install '.[ray]')."""
+    frames_per_batch: int = 100
+    """Frames per collector batch; updates follow each batch."""
+    compile: bool = False
+    """torch.compile both levels' update steps."""
+    max_episode_steps: int = 500
+    """Episode length (HIRO: 500)."""
+    warmup_frames: int = 2_500
+    """Frames collected before the first update (HIRO's 5 warm-up episodes of 500 steps)."""
+    low_updates_per_frame: float = 1.0
+    """Low-level updates per collected frame (HIRO: every step)."""
+    high_updates_per_segment: float = 1.0
+    """High-level updates per completed segment (HIRO: every c steps)."""
+    eval_episodes: int = 10
+    """Deterministic evaluation episodes per evaluation target."""
     c: int = 10
+    """The high level's period."""
     num_cells: tuple[int, ...] = (300, 300)
+    """Hidden layers of every actor and critic."""
     actor_lr: float = 1e-4
+    """Adam learning rate of the actors."""
     critic_lr: float = 1e-3
+    """Adam learning rate of the critics."""
     batch_size: int = 100
+    """Minibatch size of every update."""
     buffer_size: int = 200_000
+    """Replay capacity per level."""
     low_sigma: float = 1.0
+    """Std of the low-level exploration noise, in action units."""
     high_sigma: float = 1.0
+    """Std of the goal exploration noise, in goal units."""
     high_reward_scale: float = 0.1
+    """The high level's reward: this times the segment's summed env reward."""
     correction: bool = True
+    """HIRO's off-policy goal correction (--no-correction: the ablation)."""
 
 
 PRESETS = {
@@ -87,7 +102,14 @@ PRESETS = {
 
 def parse_config(argv: list[str]) -> Config:
     """``--preset`` picks the defaults; any other flag overrides them."""
-    return parse_preset_config(Config, PRESETS, argv, default="paper")
+    cfg = parse_preset_config(Config, PRESETS, argv, default="paper")
+    for name in ("frames_per_batch", "eval_episodes", "max_episode_steps"):
+        if getattr(cfg, name) < 1:
+            flag, value = name.replace("_", "-"), getattr(cfg, name)
+            raise SystemExit(f"error: --{flag} must be >= 1, got {value}")
+    if cfg.workers < 0:
+        raise SystemExit(f"error: --workers must be >= 0, got {cfg.workers}")
+    return cfg
 
 
 def env_id(cfg: Config) -> str:
@@ -101,17 +123,31 @@ def task(cfg: Config):
     return env
 
 
-def evaluate(agent, cfg: Config, info) -> tuple[dict[str, float], object]:
+def base_env_factory(cfg: Config) -> Callable[..., EnvBase]:
+    """The one way this recipe builds its envs (``target=``, ``transforms=`` as keywords).
+
+    It pickles: the training process, the collector's workers, Ray and the evaluation all call it.
+    """
+    return functools.partial(make_torchrl_env, env_id(cfg), max_episode_steps=cfg.max_episode_steps)
+
+
+def env_factory(cfg: Config, agent: HIRO) -> Callable[..., EnvBase]:
+    """The task env with HIRO's transforms (``target=`` picks a fixed target)."""
+    return functools.partial(base_env_factory(cfg), transforms=agent.make_transforms)
+
+
+def evaluate(agent: HIRO, cfg: Config, info) -> tuple[dict[str, float], object]:
     """Deterministic episodes at each evaluation target; the headline target's success is eval/success."""
     metrics, episode = {}, None
     targets = list(info.EVAL_TARGETS) or [None]
+    make_env = env_factory(cfg, agent)
     for i, target in enumerate(targets):
-        env = agent.wrap_env(make_torchrl_env(env_id(cfg), max_episode_steps=cfg.max_episode_steps, target=target))
+        env = make_env(target=target)
         env.set_seed(cfg.seed + 10_000)
         finals, returns = [], []
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             for _ in range(cfg.eval_episodes):
-                td = env.rollout(cfg.max_episode_steps, agent.policy)
+                td = env.rollout(cfg.max_episode_steps, agent.policy, auto_cast_to_device=True)
                 finals.append(td["next", "observation"][-1])
                 returns.append(td["next", "reward"].sum().item())
         env.close()
@@ -129,77 +165,108 @@ def evaluate(agent, cfg: Config, info) -> tuple[dict[str, float], object]:
     return metrics, episode
 
 
-def make_collector(cfg: Config, agent, remaining: int):
-    env_fn = functools.partial(make_torchrl_env, env_id(cfg), max_episode_steps=cfg.max_episode_steps,
-                               transforms=agent.make_transforms)
-    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=max(remaining, 1))
+def make_collector(cfg: Config, agent: HIRO, frames_done: int = 0,
+                   device: torch.device | str = "cpu"):
+    """The collector for the frames still to collect, its envs seeded with ``seed + frames_done``.
+
+    Every backend gets its envs from :func:`env_factory`; a resumed run meets new starts, not the
+    first ones again.
+    """
+    env_fn = env_factory(cfg, agent)
+    common = dict(frames_per_batch=cfg.frames_per_batch,
+                  total_frames=cfg.total_frames - frames_done, policy_device=device,
+                  env_device="cpu", storing_device=device)
+    seed = cfg.seed + frames_done
     if cfg.ray:
         try:
-            import ray  # noqa: F401
+            import ray
         except ImportError as err:
             raise SystemExit("--ray needs Ray: pip install '.[ray]'") from err
         from torchrl.collectors.distributed import RayCollector
 
-        return RayCollector([env_fn] * max(cfg.workers, 1), agent.policy, sync=True, **common)
+        collector = RayCollector([env_fn] * max(cfg.workers, 1), agent.policy, sync=True, **common)
+        collector.set_seed(seed)
+        # The remote collectors reset their envs when built: start again from the seeded state.
+        ray.get([remote.reset.remote() for remote in collector.remote_collectors])
+        return collector
     if cfg.workers > 0:
-        return Collector([env_fn] * cfg.workers, agent.policy, num_collectors=cfg.workers, sync=True,
-                         **common)
-    agent.env.set_seed(cfg.seed)
-    return Collector(agent.env, agent.policy, auto_register_policy_transforms=False, **common)
+        collector = Collector([env_fn] * cfg.workers, agent.policy, num_collectors=cfg.workers,
+                              sync=True, **common)
+        collector.set_seed(seed)  # seeds every worker's env (seed, seed + 1, ...) and resets them
+        return collector
+    collector = Collector(env_fn, agent.policy, auto_register_policy_transforms=False, **common)
+    collector.set_seed(seed)
+    collector.reset()  # the collector reset its env when built: start again from the seeded state
+    return collector
 
 
-def build_agent(cfg: Config, info):
+def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
     """HIRO on the task: relative goals over qpos[:15], x and y hidden from the low level."""
     gather = not info.EVAL_TARGETS
+    probe = base_env_factory(cfg)()  # its specs only
+    observation_spec, action_spec = probe.full_observation_spec, probe.full_action_spec
+    probe.close()
     return make_hiro(
-        make_torchrl_env(env_id(cfg), max_episode_steps=cfg.max_episode_steps), goal_dims=GOAL_DIMS,
-        goal_low=[-b for b in GOAL_BOUND], goal_high=GOAL_BOUND, c=cfg.c,
+        observation_spec, action_spec,
+        GoalSpace(dims=GOAL_DIMS, low=[-b for b in GOAL_BOUND], high=GOAL_BOUND), c=cfg.c,
         high_keys=("observation",) if gather else ("observation", "target"),
         # x and y are hidden from the low level
         low_observation_dims=list(range(2, info.observation_space["observation"].shape[0])),
-        num_cells=cfg.num_cells, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
-        batch_size=cfg.batch_size, buffer_size=cfg.buffer_size, low_sigma=cfg.low_sigma,
-        high_sigma=cfg.high_sigma, high_reward_scale=cfg.high_reward_scale,
-        correction=cfg.correction, compile=cfg.compile,
+        td3=TD3Settings(num_cells=cfg.num_cells, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
+                        batch_size=cfg.batch_size, buffer_size=cfg.buffer_size,
+                        compile=cfg.compile),
+        low_sigma=cfg.low_sigma, high_sigma=cfg.high_sigma, high_reward_scale=cfg.high_reward_scale,
+        correction=cfg.correction, device=device,
     )
 
 
+def make_step(cfg: Config, agent: HIRO) -> Callable[[object, LoopState], dict[str, float]]:
+    """The loop's step: store the batch, then (after the warm-up) update both levels."""
+
+    def step(batch, st: LoopState) -> dict[str, float]:
+        added = agent.extend(batch)
+        if st.frames < cfg.warmup_frames:
+            return {}
+        return agent.update(low_updates=round(batch.numel() * cfg.low_updates_per_frame),
+                            high_updates=round(added * cfg.high_updates_per_segment))
+
+    return step
+
+
 def main(cfg: Config) -> dict:
-    out = run_dir("hiro_ant", cfg.out)
-    torch.manual_seed(cfg.seed)
+    run = Run.start("hiro_ant", cfg, exp_name=f"hiro_{cfg.env}")
     info = task(cfg)
     gather = not info.EVAL_TARGETS
-    agent = build_agent(cfg, info)
-    ckpt = out / "checkpoint.pt"
-    state = resume(agent, ckpt) if cfg.resume else LoopState()
-    write_config(out, cfg)
-    log = MetricsWriter(out, logger=cfg.logger, exp_name=f"hiro_{cfg.env}",
-                        resume_frames=state.frames if cfg.resume else None)
-    collector = make_collector(cfg, agent, cfg.total_frames - state.frames)
-    state = train(agent, collector, lambda: evaluate(agent, cfg, info), log, state,
-                  total_frames=cfg.total_frames, warmup_frames=cfg.warmup_frames,
-                  low_updates_per_frame=cfg.low_updates_per_frame,
-                  high_updates_per_segment=cfg.high_updates_per_segment, eval_every=cfg.eval_every,
-                  checkpoint_every=cfg.checkpoint_every, checkpoint_path=ckpt, desc=f"hiro {cfg.env}")
-    collector.shutdown()
+    agent = build_agent(cfg, info, run.device)
+    state = LoopState.from_dict(run.restore(agent))
+    # The collector starts fresh episodes: a segment carried in the checkpoint has no continuation.
+    agent.segments.reset()
+    collector = make_collector(cfg, agent, state.frames, run.device)
+    last_episode = {}
+
+    def evaluate_now(st: LoopState) -> dict[str, float]:
+        metrics, last_episode["td"] = evaluate(agent, cfg, info)
+        return metrics
+
+    state = train(collector, agent, make_step(cfg, agent), run=run, state=state,
+                  total_frames=cfg.total_frames, eval_every=cfg.eval_every,
+                  checkpoint_every=cfg.checkpoint_every, evaluate=evaluate_now, policy=agent.policy,
+                  desc=f"hiro {cfg.env}")
 
     metric = "eval/return" if gather else "eval/success"
-    plot_curves(out / "learning_curve.png", {"HIRO": log.series(metric)}, ylabel=metric,
+    plot_curves(run.dir / "learning_curve.png", {"HIRO": run.log.series(metric)}, ylabel=metric,
                 title=f"HIRO on {cfg.env}, seed {cfg.seed}")
-    if state.last_eval is not None:
-        ep = state.last_eval
+    if "td" in last_episode:
+        ep = last_episode["td"].cpu()
         obs = ep["observation"][:, list(info.GOAL_DIMS)[:2]]
         positions = torch.cat([obs[:1], ep["next", "observation"][:, :2]])
         subgoals = (ep["observation"][:, :2] + ep["goal"][:, :2])[ep["goal_refreshed"].squeeze(-1)]
         target = list(info.EVAL_TARGETS)[-1] if not gather else None
-        plot_task(info, out / "trajectory.png", positions=positions, subgoals=subgoals, target=target,
-                  title=f"{cfg.env}: deterministic evaluation episode")
-    summary = {**state.eval_metrics, "frames": state.frames, "wall_seconds": state.wall_seconds,
-               "frames_per_second": state.frames / max(state.wall_seconds, 1e-9), "seed": cfg.seed,
-               "preset": cfg.preset, "env": cfg.env}
-    write_json(out / "summary.json", summary)
-    print(f"summary: {summary}\nwritten to {out}")
-    return summary
+        plot_task(info, run.dir / "trajectory.png", positions=positions, subgoals=subgoals,
+                  target=target, title=f"{cfg.env}: deterministic evaluation episode")
+    return run.finish({**state.eval_metrics, "frames": state.frames,
+                       "wall_seconds": state.wall_seconds,
+                       "frames_per_second": state.frames_per_second, "env": cfg.env})
 
 
 if __name__ == "__main__":

@@ -508,7 +508,6 @@ def test_bad_arguments_raise_value_error_at_construction(make, match):
         (lambda: GoalTransition([0], observation_key=("a", 1)), "observation_key"),
         (lambda: GoalTransition([0], goal_key=()), "goal_key"),
         (lambda: IntrinsicReward([0], out_key=""), "out_key"),
-        (lambda: IntrinsicReward([0], out_key=None), "out_key"),
         (lambda: GoalTransition([0], goal_spec=(2,)), "goal_spec"),
     ],
 )

@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 
 from torchrl_hrl.envs import PointNavEnv
-from torchrl_hrl.hiro import make_hiro
+from torchrl_hrl.hiro import GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.modules import GoalRefresh
 
 C, BOUND = 10, 3.0
@@ -40,15 +40,17 @@ def subgoal_success(agent, n=64, tol=0.5) -> float:
 
 def test_low_level_alone_learns_to_reach_nearby_subgoals():
     torch.manual_seed(0)
-    agent = make_hiro(PointNavEnv(batch_size=[8], start_noise=4.0), goal_dims=[0, 1],
-                      goal_low=[-BOUND, -BOUND], goal_high=[BOUND, BOUND], c=C, num_cells=(64, 64),
-                      actor_lr=1e-3, batch_size=128, low_sigma=0.2)
+    base = PointNavEnv(batch_size=[8], start_noise=4.0)
+    agent = make_hiro(base.full_observation_spec, base.full_action_spec,
+                      GoalSpace(dims=[0, 1], low=[-BOUND, -BOUND], high=[BOUND, BOUND]), c=C,
+                      td3=TD3Settings(num_cells=(64, 64), actor_lr=1e-3, batch_size=128), low_sigma=0.2)
+    env = agent.wrap_env(base)
     before = subgoal_success(agent)
     explore = TensorDictSequential(
         GoalRefresh(TensorDictModule(UniformGoal(), ["observation"], ["goal"]), C), agent.low_actor,
         AdditiveGaussianModule(spec=agent.action_spec, sigma_init=0.2, sigma_end=0.2))
-    agent.env.set_seed(0)
-    collector = Collector(agent.env, explore, frames_per_batch=400, total_frames=6_000,
+    env.set_seed(0)
+    collector = Collector(env, explore, frames_per_batch=400, total_frames=6_000,
                           auto_register_policy_transforms=False)
     for batch in collector:
         agent.extend(batch)

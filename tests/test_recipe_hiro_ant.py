@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 from recipes_util import load_recipe, rows, run_smoke
 
 recipe = load_recipe("hiro_ant")
@@ -45,7 +46,26 @@ def test_resume_continues_frames_and_metrics(tmp_path):
     after = rows(out / "metrics.csv")
     assert summary["frames"] == 600
     assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
-    assert [float(r["frames"]) for r in after] == [300.0, 600.0]
+    assert [float(r["frames"]) for r in after] == [100.0 * i for i in range(1, 7)]  # every batch
+    assert [r["frames"] for r in after if r["eval/success"] != ""] == ["300.0", "600.0"]
+
+
+def first_observations(cfg, agent, frames_done=0):
+    torch.manual_seed(0)  # the exploration noise of the training process
+    collector = recipe.make_collector(cfg, agent, frames_done)
+    try:
+        return next(iter(collector))["observation"].clone()
+    finally:
+        collector.shutdown()
+
+
+def test_collector_envs_follow_the_seed_and_the_frames_done(tmp_path):
+    """The env is seeded with seed + frames done: a run repeats, a resumed run meets new starts."""
+    cfg = recipe.parse_config(["--preset", "smoke", "--out", str(tmp_path)])
+    agent = recipe.build_agent(cfg, recipe.task(cfg))
+    a, b = first_observations(cfg, agent), first_observations(cfg, agent)
+    assert torch.equal(a, b)
+    assert not torch.equal(a[0], first_observations(cfg, agent, frames_done=300)[0])
 
 
 def test_multiprocess_collection(tmp_path):
@@ -59,8 +79,6 @@ def test_multiprocess_collection(tmp_path):
 
 def _saturate_low_actor(agent) -> None:
     """Make the low actor output its upper action bound everywhere."""
-    import torch
-
     last = [m for m in agent.low_actor.modules() if isinstance(m, torch.nn.Linear)][-1]
     with torch.no_grad():
         last.weight.zero_()
@@ -76,10 +94,11 @@ def test_trained_weights_reach_the_workers(tmp_path, backend):
         extra = ["--ray"]
     cfg = recipe.parse_config(["--preset", "smoke", "--workers", "2", *extra, "--out", str(tmp_path)])
     agent = recipe.build_agent(cfg, recipe.task(cfg))
-    collector = recipe.make_collector(cfg, agent, 400)
+    collector = recipe.make_collector(cfg, agent)
     try:
         batches = iter(collector)
-        before = next(batches)["action"].mean().item()
+        first = next(batches)
+        before = first["action"].mean().item()
         _saturate_low_actor(agent)
         collector.update_policy_weights_()
         after = next(batches)["action"].mean().item()
@@ -89,3 +108,17 @@ def test_trained_weights_reach_the_workers(tmp_path, backend):
             ray.shutdown()
     high = agent.action_spec.space.high.mean().item()
     assert abs(before) < 0.3 * high and after > 0.5 * high, (before, after, high)
+    if backend == "ray":
+        return  # the seeding of Ray's remote collectors is not checked here (batch layout)
+    # Each worker's env was seeded (seed, then the seed its predecessor's set_seed returned) and
+    # reset: its first frame is the seeded reset of an env built by the same factory.
+    reference = recipe.env_factory(cfg, agent)()
+    seed, starts = cfg.seed, []
+    for _ in range(cfg.workers):
+        next_seed = reference.set_seed(seed)
+        starts.append(reference.reset()["observation"])
+        seed = next_seed
+    reference.close()
+    observations = first["observation"].reshape(cfg.workers, -1, starts[0].shape[-1])
+    for worker, start in enumerate(starts):
+        assert torch.equal(observations[worker, 0], start), worker

@@ -3,35 +3,123 @@
 Nachum, Gu, Lee, Levine (2018), "Data-Efficient Hierarchical Reinforcement Learning",
 https://arxiv.org/abs/1805.08296.
 
-``make_hiro`` wires: the env transforms (StepCounter, GoalTransition, IntrinsicReward), the
-hierarchical policy (GoalRefresh around a noisy high-level actor, then a noisy low-level
-actor), one replay buffer per level (the high one relabels goals with
-OffPolicyGoalCorrection on every sample), the SegmentBuilder that turns collected frames
-into high-level transitions, and one OffPolicyUpdater (TD3Loss by default) per level.
+:func:`make_hiro` takes the task's specs and wires: the env transforms (StepCounter,
+GoalTransition, IntrinsicReward), the hierarchical policy (GoalRefresh around a noisy
+high-level actor, then a noisy low-level actor), one replay buffer per level (the high one
+relabels goals with OffPolicyGoalCorrection on every sample), the SegmentBuilder that turns
+collected frames into high-level transitions, and one OffPolicyUpdater (TD3Loss by default) per
+level. It returns a :class:`HIRO`; the caller builds the envs (``HIRO.wrap_env`` or
+``HIRO.make_transforms``), so that one env factory serves training, workers and evaluation.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from tensordict.utils import NestedKey
-from torchrl.data import Bounded, LazyTensorStorage, ReplayBuffer
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, EnvBase, StepCounter, TransformedEnv
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import LossModule, TD3Loss
 
-from torchrl_hrl._checks import check_goal_dims, check_positive_int
+from torchrl_hrl._checks import check_goal_dims, check_key, check_positive_int
 from torchrl_hrl.data import SegmentBuilder
+from torchrl_hrl.experiment import load_replay_buffer_state, replay_buffer_state
 from torchrl_hrl.modules import GoalRefresh, make_goal_exploration
-from torchrl_hrl.modules.networks import make_actor, make_critic, spec_bounds
+from torchrl_hrl.modules.networks import group_of, in_group, make_actor, make_critic, spec_bounds
 from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
 from torchrl_hrl.transforms import GoalTransition, IntrinsicReward, OffPolicyGoalCorrection
 
 LossFactory = Callable[[TensorDictModule, TensorDictModule, Bounded], LossModule]
+
+
+@dataclass(frozen=True)
+class GoalSpace:
+    """The high level's relative goals: the observation dims they move, and their box.
+
+    Args:
+        dims (sequence of int): observation dims the goals speak about (negative from the end).
+        low (sequence of float): lower bound of the relative goal, one per dim.
+        high (sequence of float): upper bound, one per dim, ``> low``.
+
+    Examples:
+        >>> goal = GoalSpace(dims=[0, 1], low=[-5, -5], high=[5, 5])
+        >>> goal.dims, goal.spec.space.high
+        ((0, 1), tensor([5., 5.]))
+    """
+
+    dims: Sequence[int]
+    low: Sequence[float]
+    high: Sequence[float]
+
+    def __post_init__(self):
+        dims = check_goal_dims(self.dims)
+        low = torch.as_tensor(self.low, dtype=torch.float32)
+        high = torch.as_tensor(self.high, dtype=torch.float32)
+        if low.shape != (len(dims),) or high.shape != (len(dims),):
+            raise ValueError(
+                f"goal low and high must hold one bound per goal dim ({len(dims)}), "
+                f"got shapes {tuple(low.shape)} and {tuple(high.shape)}"
+            )
+        if not (low < high).all():
+            raise ValueError(
+                f"goal low must be < high on every goal dim, got {self.low} and {self.high}"
+            )
+        object.__setattr__(self, "dims", tuple(dims))
+        object.__setattr__(self, "low", tuple(low.tolist()))
+        object.__setattr__(self, "high", tuple(high.tolist()))
+
+    @property
+    def spec(self) -> Bounded:
+        """The goal box as a TorchRL spec of shape ``[len(dims)]``."""
+        return Bounded(torch.tensor(self.low), torch.tensor(self.high), shape=(len(self.dims),))
+
+
+@dataclass(frozen=True)
+class TD3Settings:
+    """TD3's settings, shared by both levels (defaults: HIRO's).
+
+    Args:
+        num_cells: hidden sizes of every actor and critic (HIRO: 300-300).
+        actor_lr / critic_lr: Adam learning rates.
+        gamma: discount.
+        tau: SoftUpdate rate of the target networks.
+        policy_delay: actor and target updates every this many critic updates.
+        policy_noise / noise_clip: TD3's target policy smoothing (the default loss factory).
+        batch_size: transitions per update, per level.
+        buffer_size: replay capacity, per level.
+        compile: ``torch.compile`` both levels' update steps.
+    """
+
+    num_cells: tuple[int, ...] = (300, 300)
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_delay: int = 2
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    batch_size: int = 100
+    buffer_size: int = 200_000
+    compile: bool = False
+
+    def __post_init__(self):
+        for name in ("policy_delay", "batch_size", "buffer_size"):
+            check_positive_int(getattr(self, name), name)
+        cells = tuple(self.num_cells)
+        if any(isinstance(n, bool) or not isinstance(n, int) or n <= 0 for n in cells):
+            raise ValueError(f"num_cells must be positive ints, got {self.num_cells!r}")
+        object.__setattr__(self, "num_cells", cells)
+        for name in ("actor_lr", "critic_lr"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite float > 0, got {value!r}")
 
 
 def td3_loss_factory(policy_noise: float = 0.2, noise_clip: float = 0.5) -> LossFactory:
@@ -60,35 +148,93 @@ def hiro_transforms(goal_dims: Sequence[int], *, intrinsic_scale: float = 1.0,
     )
 
 
-def _set_keys(loss: LossModule, **keys) -> None:
-    # Only the keys a loss accepts: DDPGLoss, for instance, has no "action" key (it reads
-    # the actor's output key directly).
-    accepted = loss._AcceptedKeys.__dataclass_fields__
-    loss.set_keys(**{k: v for k, v in keys.items() if k in accepted})
+def _point_loss_at(loss: LossModule, level: str, *, reward: NestedKey,
+                   action: NestedKey, value: NestedKey, done: NestedKey = "done",
+                   terminated: NestedKey = "terminated") -> None:
+    """Point a loss at the hierarchy's keys with its public ``set_keys``.
+
+    The reward key is required: a low-level loss that cannot read it would train on the env's
+    reward instead of the intrinsic one.
+    The other keys are optional: a loss without an action key (DDPGLoss) reads the action
+    through its critic's in_keys, which already name it; one without a ``state_action_value``
+    or done key reads its critic's output or the root flags directly.
+    """
+    try:
+        loss.set_keys(reward=reward)
+    except ValueError as err:
+        raise ValueError(
+            f"the {level} level's loss {type(loss).__name__} has no 'reward' key to point at "
+            f"{reward!r}: it would train on another reward; use a loss whose set_keys accepts "
+            "reward="
+        ) from err
+    optional = {"action": action, "state_action_value": value, "done": done,
+                "terminated": terminated}
+    for name, key in optional.items():
+        try:
+            loss.set_keys(**{name: key})
+        except ValueError:
+            pass
 
 
-def _feature_size(env: EnvBase, key: NestedKey) -> int:
-    return int(env.full_observation_spec[key].shape[-1])
+def _feature_size(spec: Composite, key: NestedKey, name: str) -> int:
+    if key not in spec.keys(True, True):
+        keys = list(spec.keys(True, True))
+        raise ValueError(f"{name} {key!r} is not in the observation spec {keys}")
+    shape = spec[key].shape
+    if len(shape) <= spec.ndim:
+        raise ValueError(
+            f"{name} {key!r} must have a feature dim, got a spec of shape {tuple(shape)}"
+        )
+    return int(shape[-1])
 
 
+@dataclass
 class HIRO:
     """The assembled two-level agent; build it with :func:`make_hiro`.
 
-    Attributes:
-        env: the training env with HIRO's transforms appended.
-        policy: the hierarchical exploration policy (deterministic under
-            ``set_exploration_type(ExplorationType.DETERMINISTIC)``).
-        low_actor / high_actor: the deterministic actors.
-        low_updater / high_updater: one OffPolicyUpdater per level.
-        low_buffer / high_buffer: replay buffers (the high one corrects goals on sample).
-        segments: the SegmentBuilder.
+    It holds no env: :meth:`wrap_env` (or :attr:`make_transforms` in a worker's env factory)
+    adds HIRO's transforms to an env built from the same specs.
     """
 
-    def __init__(self, **parts):
-        self.__dict__.update(parts)
+    #: The hierarchical exploration policy, GoalRefresh(noisy high actor) then the noisy low
+    #: actor; deterministic under ``set_exploration_type(ExplorationType.DETERMINISTIC)``.
+    policy: TensorDictSequential
+    #: The deterministic low-level actor ``(observation, goal) -> action``.
+    low_actor: TensorDictModule
+    #: The deterministic high-level actor ``high_keys -> goal``.
+    high_actor: TensorDictModule
+    #: Optimiser step of the low level's loss (reads the intrinsic reward).
+    low_updater: OffPolicyUpdater
+    #: Optimiser step of the high level's loss (its action is the goal).
+    high_updater: OffPolicyUpdater
+    #: Every collected frame, restricted to ``low_keys``.
+    low_buffer: ReplayBuffer
+    #: Completed high-level segments; its transform corrects their goals on every sample.
+    high_buffer: ReplayBuffer
+    #: Turns the stream of frames into high-level segments (carries unfinished ones).
+    segments: SegmentBuilder
+    #: Picklable factory of the env transforms (StepCounter, GoalTransition, IntrinsicReward).
+    make_transforms: Callable[[], Compose]
+    #: The entries of a frame the low level trains on.
+    low_keys: list[NestedKey]
+    #: The goal box (the high level's action spec).
+    goal_spec: Bounded
+    #: The low level's action box, one per agent for grouped actions.
+    action_spec: Bounded
+    #: The observation dims the goals speak about.
+    goal_dims: list[int]
+    #: The high level's period.
+    c: int
+    #: Transitions per update, per level (no update before a buffer holds that many).
+    batch_size: int
+    #: Where the correction writes its chosen candidate's index (``None`` without correction).
+    correction_index_key: NestedKey | None = None
+    #: The group of the low level's per-agent entries (``()``: flat data); the env's shared
+    #: ``("next", "done")`` / ``"terminated"`` are copied into it for the low level's loss.
+    low_group: tuple[str, ...] = ()
 
     def wrap_env(self, env: EnvBase) -> TransformedEnv:
-        """The same transforms on another env (for example an evaluation env)."""
+        """``env`` with HIRO's transforms (training, evaluation)."""
         return TransformedEnv(env, self.make_transforms())
 
     def extend(self, frames: TensorDictBase) -> int:
@@ -97,11 +243,23 @@ class HIRO:
         Returns the number of high-level transitions added.
         """
         frames = frames.detach()  # frames from a rollout outside a collector may carry a graph
+        if self.low_group:
+            self._share_done_with_agents(frames)
         self.low_buffer.extend(frames.select(*self.low_keys, strict=True).reshape(-1))
         segments = self.segments(frames)
         if segments.numel():
             self.high_buffer.extend(segments)
         return segments.numel()
+
+    def _share_done_with_agents(self, frames: TensorDictBase) -> None:
+        """``("next", *group, flag) = ("next", flag)`` broadcast over the agents (TorchRL's layout:
+        a loss on per-agent rewards needs per-agent done flags of the same shape)."""
+        group = frames.get(("next", *self.low_group))
+        for name in ("done", "terminated"):
+            flag = frames.get(("next", name))
+            agent_dims = group.batch_dims - (flag.ndim - 1)
+            flag = flag.reshape(*flag.shape[:-1], *([1] * agent_dims), flag.shape[-1])
+            group.set(name, flag.expand(*group.batch_size, flag.shape[-1]))
 
     def update(self, low_updates: int, high_updates: int) -> dict[str, float]:
         """Run the given numbers of updates per level; returns averaged metrics."""
@@ -118,180 +276,231 @@ class HIRO:
             for _ in range(high_updates):
                 batch = self.high_buffer.sample()
                 record("high", self.high_updater.step(batch))
-                if ("correction", "index") in batch.keys(True):
+                if self.correction_index_key is not None:
                     metrics.setdefault("train/high_relabel_fraction", []).append(
-                        (batch["correction", "index"] != 0).float().mean().item()
+                        (batch[self.correction_index_key] != 0).float().mean().item()
                     )
         return {k: sum(v) / len(v) for k, v in metrics.items()}
 
     def state_dict(self) -> dict:
+        """What resuming needs: both updaters, the buffers' stored rows, the segment carry."""
         return {
             "low_updater": self.low_updater.state_dict(),
             "high_updater": self.high_updater.state_dict(),
-            "low_buffer": self.low_buffer.state_dict(),
-            "high_buffer": self.high_buffer.state_dict(),
+            "low_buffer": replay_buffer_state(self.low_buffer),
+            "high_buffer": replay_buffer_state(self.high_buffer),
             "segments": self.segments.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.low_updater.load_state_dict(state["low_updater"])
         self.high_updater.load_state_dict(state["high_updater"])
-        self.low_buffer.load_state_dict(state["low_buffer"])
-        self.high_buffer.load_state_dict(state["high_buffer"])
+        load_replay_buffer_state(self.low_buffer, state["low_buffer"])
+        load_replay_buffer_state(self.high_buffer, state["high_buffer"])
         self.segments.load_state_dict(state["segments"])
 
 
 def make_hiro(
-    env: EnvBase,
-    goal_dims: Sequence[int],
-    goal_low: Sequence[float],
-    goal_high: Sequence[float],
+    observation_spec: Composite,
+    action_spec: Composite,
+    goal: GoalSpace,
     *,
     c: int = 10,
     high_keys: Sequence[NestedKey] = ("observation",),
     low_observation_dims: Sequence[int] | None = None,
-    num_cells: Sequence[int] = (300, 300),
-    gamma: float = 0.99,
-    tau: float = 0.005,
-    actor_lr: float = 1e-4,
-    critic_lr: float = 1e-3,
-    policy_delay: int = 2,
+    td3: TD3Settings = TD3Settings(),
     low_sigma: float | Sequence[float] = 1.0,
     high_sigma: float | Sequence[float] = 1.0,
     high_reward_scale: float = 0.1,
     intrinsic_scale: float = 1.0,
-    buffer_size: int = 200_000,
-    batch_size: int = 100,
     num_candidates: int = 8,
     correction: bool = True,
     low_loss: LossFactory | None = None,
     high_loss: LossFactory | None = None,
-    compile: bool = False,
     observation_key: NestedKey = "observation",
     goal_key: NestedKey = "goal",
     action_key: NestedKey = "action",
+    reward_key: NestedKey = "reward",
+    device: torch.device | str | None = None,
 ) -> HIRO:
-    """Assemble HIRO on ``env`` (defaults: the paper's agent settings).
+    """Assemble HIRO for a task with these specs (defaults: the paper's agent settings).
 
     Args:
-        env: the task env; it must emit ``observation_key`` and the ``high_keys``.
-        goal_dims: observation dims the relative goals speak about.
-        goal_low / goal_high: bounds of the relative goal, one per goal dim.
+        observation_spec (Composite): the task env's ``full_observation_spec`` (before HIRO's
+            transforms); it must hold ``observation_key`` and the ``high_keys``.
+        action_spec (Composite): the task env's ``full_action_spec``; it must hold a Bounded
+            ``action_key``.
+        goal (GoalSpace): the relative goals' dims and box.
 
     Keyword Args:
-        c: the high level's period.
-        high_keys: what the high level observes (e.g. ``("observation", "target")``).
-        low_observation_dims: observation dims the low level sees (``None``: all). HIRO hides x, y.
-        num_cells: hidden sizes of every actor and critic (HIRO: 300-300).
-        gamma, tau, actor_lr, critic_lr, policy_delay: TD3's settings, shared by both levels.
-        low_sigma / high_sigma: std of the Gaussian exploration noise, raw units (scalar or per dim).
-        high_reward_scale: the high level's reward is this times the segment's summed env reward.
-        intrinsic_scale: the low level's reward is ``-intrinsic_scale * ||s + g - s'||``.
-        buffer_size / batch_size: per level.
-        num_candidates: Gaussian candidates of the goal correction (plus the original and the difference).
-        correction: ``False`` disables the off-policy correction (the ablation).
+        c (int): the high level's period.
+        high_keys (sequence of NestedKey): what the high level observes (e.g.
+            ``("observation", "target")``).
+        low_observation_dims (sequence of int, optional): observation dims the low level sees
+            (``None``: all). HIRO hides x, y.
+        td3 (TD3Settings): networks, optimisers, replay and TD3's settings, shared by both levels.
+        low_sigma / high_sigma (float or sequence of float): std of the Gaussian exploration
+            noise, raw units (scalar or per dim).
+        high_reward_scale (float): the high level's reward is this times the segment's summed
+            env reward.
+        intrinsic_scale (float): the low level's reward is ``-intrinsic_scale * ||s + g - s'||``.
+        num_candidates (int): Gaussian candidates of the goal correction (plus the original and
+            the difference).
+        correction (bool): ``False`` disables the off-policy correction (the ablation).
         low_loss / high_loss: factories ``(actor, critic, action_spec) -> LossModule``;
-            default :func:`td3_loss_factory`. Any TorchRL actor-critic loss whose inputs match works,
-            for example ``lambda a, q, spec: DDPGLoss(a, q)``.
-        compile: ``torch.compile`` both levels' update steps.
+            default :func:`td3_loss_factory` with ``td3``'s target noise. Any TorchRL
+            actor-critic loss whose inputs match works, for example ``lambda a, q, spec:
+            DDPGLoss(a, q)``; the low level's must accept a ``reward`` key.
+        observation_key / goal_key / action_key (NestedKey): the low level's entries.
+        reward_key (NestedKey): the env's reward (``env.reward_key``), summed into the high
+            level's reward.
+        device (torch.device, optional): where the networks, losses and replay buffers live
+            (the env stays where it is; collectors move the data). Defaults to the CPU.
+
+    Per-agent data works as TorchRL's multi-agent envs lay it out: with
+    ``observation_key=("agents", "observation")`` (and the goal, action and reward keys in the
+    same group) the networks are shared by the agents, each agent keeps its own action bounds,
+    the low level trains on ``[N, n_agents]`` frames (the shared done flags are copied into the
+    group) and the high level on one segment per agent.
+
+    Raises:
+        ValueError: for a goal dim outside the observation, a missing key, a loss that has no
+            ``reward`` key to point at the level's reward, or the goal correction with action
+            bounds that differ per agent.
+        TypeError: if a spec is not a Composite, ``goal`` not a GoalSpace or ``td3`` not a
+            TD3Settings.
 
     Examples:
-        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
         >>> from torchrl_hrl.envs import PointNavEnv
-        >>> agent = make_hiro(PointNavEnv(batch_size=[2]), goal_dims=[0, 1], goal_low=[-5, -5],
-        ...                   goal_high=[5, 5], c=5, high_keys=("observation", "target"),
-        ...                   num_cells=(16,), batch_size=8)
-        >>> frames = agent.env.rollout(20, agent.policy, break_when_any_done=False)
+        >>> base = PointNavEnv(batch_size=[2])
+        >>> agent = make_hiro(base.full_observation_spec, base.full_action_spec,
+        ...                   GoalSpace(dims=[0, 1], low=[-5, -5], high=[5, 5]), c=5,
+        ...                   high_keys=("observation", "target"),
+        ...                   td3=TD3Settings(num_cells=(16,), batch_size=8))
+        >>> env = agent.wrap_env(base)
+        >>> frames = env.rollout(20, agent.policy, break_when_any_done=False)
         >>> agent.extend(frames)
         8
         >>> sorted(agent.update(low_updates=2, high_updates=1))[:2]
         ['train/high_loss_actor', 'train/high_loss_qvalue']
     """
+    for name, spec in (("observation_spec", observation_spec), ("action_spec", action_spec)):
+        if not isinstance(spec, Composite):
+            raise TypeError(
+                f"{name} must be a Composite (the env's full_{name}), got {type(spec).__name__}"
+            )
+    if not isinstance(goal, GoalSpace):
+        raise TypeError(f"goal must be a GoalSpace, got {type(goal).__name__}")
+    if not isinstance(td3, TD3Settings):
+        raise TypeError(f"td3 must be a TD3Settings, got {type(td3).__name__}")
     c = check_positive_int(c, "c")
-    check_positive_int(batch_size, "batch_size")
-    check_positive_int(buffer_size, "buffer_size")
-    obs_dim = _feature_size(env, observation_key)
-    goal_dims = check_goal_dims(goal_dims, obs_dim)
-    goal_low_t = torch.as_tensor(goal_low, dtype=torch.float32)
-    goal_high_t = torch.as_tensor(goal_high, dtype=torch.float32)
-    if goal_low_t.shape != (len(goal_dims),) or goal_high_t.shape != (len(goal_dims),):
-        raise ValueError(
-            f"goal_low and goal_high must hold one bound per goal dim ({len(goal_dims)}), "
-            f"got shapes {tuple(goal_low_t.shape)} and {tuple(goal_high_t.shape)}"
-        )
-    if not (goal_low_t < goal_high_t).all():
-        raise ValueError("goal_low must be < goal_high on every goal dim")
+    observation_key = check_key(observation_key, "observation_key")
+    goal_key = check_key(goal_key, "goal_key")
+    action_key = check_key(action_key, "action_key")
+    reward_key = check_key(reward_key, "reward_key")
+    device = torch.device("cpu") if device is None else torch.device(device)
+
+    obs_dim = _feature_size(observation_spec, observation_key, "observation_key")
+    goal_dims = check_goal_dims(goal.dims, obs_dim)
     if low_observation_dims is not None:
         low_observation_dims = check_goal_dims(low_observation_dims, obs_dim, "low_observation_dims")
-    missing = [k for k in high_keys if k not in env.full_observation_spec.keys(True)]
-    if missing:
-        raise ValueError(f"high_keys {missing} are not in the env's observation spec "
-                         f"{list(env.full_observation_spec.keys(True, True))}")
+    high_keys = [check_key(k, "high_keys") for k in high_keys]
+    high_in = sum(_feature_size(observation_spec, k, "high_keys") for k in high_keys)
+    if action_key not in action_spec.keys(True, True):
+        keys = list(action_spec.keys(True, True))
+        raise ValueError(f"action_key {action_key!r} is not in the action spec {keys}")
 
-    goal_spec = Bounded(goal_low_t, goal_high_t, shape=(len(goal_dims),))
-    act_low, act_high = spec_bounds(env.full_action_spec[action_key])
-    action_spec = Bounded(act_low, act_high, shape=act_low.shape)
+    goal_spec = goal.spec.to(device)
+    # Bounds of one env element, kept per agent for grouped actions ([n_agents, act_dim]).
+    act_low, act_high = spec_bounds(action_spec[action_key], batch_dims=action_spec.ndim)
+    act_low, act_high = act_low.to(device), act_high.to(device)
+    low_action_spec = Bounded(act_low, act_high, shape=act_low.shape, device=device)
     act_dim = act_low.shape[-1]
     goal_dim = len(goal_dims)
+    goal_low, goal_high = goal_spec.space.low, goal_spec.space.high
 
     make_transforms = functools.partial(hiro_transforms, goal_dims, intrinsic_scale=intrinsic_scale,
                                         observation_key=observation_key, goal_key=goal_key)
-    train_env = TransformedEnv(env, make_transforms())
+    # Where IntrinsicReward writes by default: beside the observation. Per-agent observations
+    # give per-agent rewards, which the low level's loss pairs with per-agent done flags.
+    low_group = group_of([observation_key])
+    intrinsic_key = in_group(low_group, "intrinsic_reward")
+    low_done_key = in_group(low_group, "done")
+    low_terminated_key = in_group(low_group, "terminated")
 
+    cells = td3.num_cells
     low_in = len(low_observation_dims) if low_observation_dims is not None else obs_dim
-    low_actor = make_actor([observation_key, goal_key], action_key, action_spec, low_in + goal_dim,
-                           num_cells=num_cells, observation_dims=low_observation_dims)
+    # batch_dims=0: both specs are already those of one env element (per agent for groups).
+    low_actor = make_actor([observation_key, goal_key], action_key, low_action_spec,
+                           low_in + goal_dim, num_cells=cells,
+                           observation_dims=low_observation_dims, batch_dims=0).to(device)
     low_critic = make_critic([observation_key, goal_key, action_key], low_in + goal_dim + act_dim,
-                             num_cells=num_cells, observation_dims=low_observation_dims)
-    high_in = sum(_feature_size(env, k) for k in high_keys)
-    high_actor = make_actor(list(high_keys), goal_key, goal_spec, high_in, num_cells=num_cells)
-    high_critic = make_critic([*high_keys, goal_key], high_in + goal_dim, num_cells=num_cells)
+                             num_cells=cells, observation_dims=low_observation_dims).to(device)
+    high_actor = make_actor(high_keys, goal_key, goal_spec, high_in, num_cells=cells,
+                            batch_dims=0).to(device)
+    high_critic = make_critic([*high_keys, goal_key], high_in + goal_dim,
+                              num_cells=cells).to(device)
 
-    low_loss_module = (low_loss or td3_loss_factory())(low_actor, low_critic, action_spec)
-    _set_keys(low_loss_module, reward="intrinsic_reward", action=action_key)
-    high_loss_module = (high_loss or td3_loss_factory())(high_actor, high_critic, goal_spec)
-    _set_keys(high_loss_module, action=goal_key)
-    updater_kwargs = dict(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau,
-                          policy_delay=policy_delay, compile=compile)
+    default_loss = td3_loss_factory(td3.policy_noise, td3.noise_clip)
+    low_loss_module = (low_loss or default_loss)(low_actor, low_critic, low_action_spec)
+    _point_loss_at(low_loss_module, "low", reward=intrinsic_key, action=action_key,
+                   value=low_critic.out_keys[0], done=low_done_key, terminated=low_terminated_key)
+    high_loss_module = (high_loss or default_loss)(high_actor, high_critic, goal_spec)
+    _point_loss_at(high_loss_module, "high", reward=reward_key, action=goal_key,
+                   value=high_critic.out_keys[0])
+    updater_kwargs = dict(actor_lr=td3.actor_lr, critic_lr=td3.critic_lr, gamma=td3.gamma,
+                          tau=td3.tau, policy_delay=td3.policy_delay, compile=td3.compile)
 
     low_sigma_t = torch.as_tensor(low_sigma, dtype=torch.float32).expand(act_dim).clone()
     policy = TensorDictSequential(
-        GoalRefresh(make_goal_exploration(high_actor, goal_spec, high_sigma), c, goal_key=goal_key),
+        GoalRefresh(make_goal_exploration(high_actor, goal_spec, high_sigma, goal_key=goal_key), c,
+                    goal_key=goal_key),
         low_actor,
-        AdditiveGaussianModule(spec=action_spec, sigma_init=1.0, sigma_end=1.0, std=low_sigma_t.tolist(),
-                               action_key=action_key),
+        AdditiveGaussianModule(spec=low_action_spec, sigma_init=1.0, sigma_end=1.0,
+                               std=low_sigma_t.tolist(), action_key=action_key, device=device),
     )
 
     correction_transform = None
     if correction:
+        try:
+            # The correction scores segments of any agent: one action box for all of them.
+            corr_low, corr_high = spec_bounds(low_action_spec)
+        except ValueError as err:
+            raise ValueError(
+                f"the goal correction needs the same action bounds for every agent, got a "
+                f"{action_key!r} spec whose bounds differ per agent (pass correction=False)"
+            ) from err
         correction_transform = OffPolicyGoalCorrection(
-            low_actor, goal_dims, goal_low_t, goal_high_t, act_low, act_high,
+            low_actor, goal_dims, goal_low, goal_high, corr_low, corr_high,
             num_candidates=num_candidates, observation_key=observation_key, goal_key=goal_key,
             action_key=action_key,
         )
     low_keys = [observation_key, goal_key, action_key,
-                ("next", observation_key), ("next", goal_key), ("next", "intrinsic_reward"),
-                ("next", "done"), ("next", "terminated")]
+                ("next", observation_key), ("next", goal_key), ("next", intrinsic_key),
+                ("next", low_done_key), ("next", low_terminated_key)]
     return HIRO(
-        env=train_env,
-        make_transforms=make_transforms,
         policy=policy,
         low_actor=low_actor,
         high_actor=high_actor,
         low_updater=OffPolicyUpdater(low_loss_module, name="low level", **updater_kwargs),
         high_updater=OffPolicyUpdater(high_loss_module, name="high level", **updater_kwargs),
-        low_buffer=ReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size),
-        high_buffer=ReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size,
-                                 transform=correction_transform),
+        low_buffer=ReplayBuffer(storage=LazyTensorStorage(td3.buffer_size, device=device),
+                                batch_size=td3.batch_size),
+        high_buffer=ReplayBuffer(storage=LazyTensorStorage(td3.buffer_size, device=device),
+                                 batch_size=td3.batch_size, transform=correction_transform),
         segments=SegmentBuilder(c, hi_keys=tuple(high_keys), goal_key=goal_key,
-                                action_key=action_key, reward_scale=high_reward_scale),
-        low_keys=low_keys,
+                                action_key=action_key, reward_key=("next", reward_key),
+                                reward_scale=high_reward_scale),
+        make_transforms=make_transforms,
+        low_keys=[unravel_key(k) for k in low_keys],
         goal_spec=goal_spec,
-        action_spec=action_spec,
+        action_spec=low_action_spec,
         goal_dims=goal_dims,
         c=c,
-        batch_size=batch_size,
+        batch_size=td3.batch_size,
+        correction_index_key=getattr(correction_transform, "index_key", None),
+        low_group=low_group,
     )
 
 
-__all__ = ["HIRO", "hiro_transforms", "make_hiro", "td3_loss_factory"]
+__all__ = ["HIRO", "GoalSpace", "TD3Settings", "hiro_transforms", "make_hiro", "td3_loss_factory"]

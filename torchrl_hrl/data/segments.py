@@ -14,6 +14,10 @@ from torchrl_hrl._checks import check_key, check_positive_int
 __all__ = ["SegmentBuilder"]
 
 
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
 def _check_keys(keys, name: str) -> list[NestedKey]:
     if isinstance(keys, str):
         # A bare key is a common slip; a tuple is read as a list of keys, never as one nested key.
@@ -65,7 +69,7 @@ class SegmentBuilder:
         action_key (NestedKey, optional): the low-level action. Only used to build the default
             ``segment_keys``. Defaults to ``"action"``.
         refresh_key (NestedKey, optional): boolean ``[..., 1]`` flag, True where a fresh goal was chosen.
-            Defaults to ``"goal_refreshed"``.
+            Defaults to ``"goal_refreshed"`` beside ``goal_key`` (where ``GoalRefresh`` writes it).
         reward_key (NestedKey, optional): full key of the env reward, summed over the segment and written
             at the same key. Defaults to ``("next", "reward")``.
         done_key (NestedKey, optional): read and written under ``"next"``. Defaults to ``"done"``.
@@ -82,6 +86,13 @@ class SegmentBuilder:
         length_key (NestedKey, optional): written at ``(segment_prefix, length_key)``: ``[N]`` int64
             number of real steps. Defaults to ``"length"``.
         reward_scale (float, optional): multiplies the summed reward (HIRO uses 0.1). Defaults to ``1.0``.
+
+    Per-agent data: when the refresh flag lives in a group whose batch is ``[*E, T, *A]`` (TorchRL's
+    multi-agent layout, e.g. ``("agents", "goal_refreshed")`` with ``A = (n_agents,)``), every
+    (env, agent) pair is a stream of its own. Entries of that group are read per agent; entries
+    outside it (the shared ``("next", "done")``, a team reward) are shared by the env's agents.
+    Each output row is then one agent's segment (keys keep their names, the group's batch becomes
+    ``[N]``), and ``(segment_prefix, "agent")`` ``[N]`` int64 holds the agent's flat index in ``A``.
 
     Input: a TensorDict with batch shape ``[*E, T]`` (time last, any number of env dims, possibly none)
     holding the keys above. Output: a TensorDict with batch shape ``[N]`` holding ``hi_keys``,
@@ -137,7 +148,7 @@ class SegmentBuilder:
         hi_keys: Sequence[NestedKey] = ("observation",),
         goal_key: NestedKey = "goal",
         action_key: NestedKey = "action",
-        refresh_key: NestedKey = "goal_refreshed",
+        refresh_key: NestedKey | None = None,
         reward_key: NestedKey = ("next", "reward"),
         done_key: NestedKey = "done",
         terminated_key: NestedKey = "terminated",
@@ -152,6 +163,9 @@ class SegmentBuilder:
         self.hi_keys = _check_keys(hi_keys, "hi_keys")
         self.goal_key = check_key(goal_key, "goal_key")
         self.action_key = check_key(action_key, "action_key")
+        if refresh_key is None:
+            # Beside the goal, as GoalRefresh writes it: per-agent goals have per-agent flags.
+            refresh_key = unravel_key((*_as_tuple(self.goal_key)[:-1], "goal_refreshed"))
         self.refresh_key = check_key(refresh_key, "refresh_key")
         self.reward_key = check_key(reward_key, "reward_key")
         self.done_key = unravel_key(("next", check_key(done_key, "done_key")))
@@ -165,6 +179,7 @@ class SegmentBuilder:
         self.segment_prefix = segment_prefix
         self.mask_key = unravel_key((segment_prefix, check_key(mask_key, "mask_key")))
         self.length_key = unravel_key((segment_prefix, check_key(length_key, "length_key")))
+        self.agent_key = unravel_key((segment_prefix, "agent"))
         if isinstance(reward_scale, bool) or not isinstance(reward_scale, (int, float)):
             raise TypeError(f"reward_scale must be a float, got {reward_scale!r}")
         if not math.isfinite(reward_scale):
@@ -270,7 +285,10 @@ class SegmentBuilder:
             leaves = sorted(map(str, frames.keys(include_nested=True, leaves_only=True)))
             raise KeyError(f"SegmentBuilder: frames lack the keys {missing}; they hold {leaves}")
 
-        env_shape = frames.batch_size[:-1]
+        # Per-agent refresh flags (in a group of batch [*E, T, *A]) make every (env, agent) pair a
+        # stream of its own; entries outside the group (shared done, team reward) are broadcast.
+        agent_shape = self._agent_shape(frames)
+        env_shape = frames.batch_size[:-1] + agent_shape
         n_time = frames.batch_size[-1]
         n_env = math.prod(env_shape)
         c = self.c
@@ -287,15 +305,12 @@ class SegmentBuilder:
         if expect_refresh is None:
             expect_refresh = torch.zeros(n_env, dtype=torch.bool)
 
-        # Flatten env-major: with time the last batch dim, frame (e, t) lands at e * T + t.
-        n_batch = frames.batch_dims
+        # Flatten stream-major: with time the last frame dim, frame (e, t) lands at e * T + t.
         work: dict[NestedKey, torch.Tensor] = {}
         for k in self._required:
-            v = frames.get(k)
-            work[k] = v.reshape(n_env * n_time, *v.shape[n_batch:])
+            work[k] = self._streams(frames, k, agent_shape)
         if self.truncated_key in present:
-            v = frames.get(self.truncated_key)
-            work[self.truncated_key] = v.reshape(n_env * n_time, *v.shape[n_batch:])
+            work[self.truncated_key] = self._streams(frames, self.truncated_key, agent_shape)
         else:
             done = work[self.done_key]
             work[self.truncated_key] = done.bool() & ~work[self.terminated_key].bool().reshape(
@@ -367,6 +382,9 @@ class SegmentBuilder:
         emit = complete & valid
 
         out = self._gather(work, seg_first, seg_last, seg_id, length, emit, n_seg, device)
+        if agent_shape:
+            n_agents = math.prod(agent_shape)
+            out.set(self.agent_key, env[seg_first[emit]] % n_agents)
 
         # Commit the new state. An unfinished orphan is dropped, not carried: it is never emitted, and the
         # frames that continue it in the next call start a new orphan there.
@@ -385,6 +403,31 @@ class SegmentBuilder:
         return out
 
     # --------------------------------------------------------------- helpers
+    def _parent_batch(self, frames: TensorDictBase, key: NestedKey) -> torch.Size:
+        parent = _as_tuple(key)[:-1]
+        return frames.get(unravel_key(parent)).batch_size if parent else frames.batch_size
+
+    def _agent_shape(self, frames: TensorDictBase) -> torch.Size:
+        """The agent dims ``A`` of the refresh flag's group (batch ``[*E, T, *A]``), else ``()``."""
+        return self._parent_batch(frames, self.refresh_key)[frames.batch_dims :]
+
+    def _streams(self, frames: TensorDictBase, key: NestedKey,
+                 agent_shape: torch.Size) -> torch.Tensor:
+        """``key`` as ``[n_streams * T, *feature]``, streams ordered (env, agent)."""
+        v = frames.get(key)
+        n_batch = frames.batch_dims
+        n_agent = len(agent_shape)
+        lead = frames.batch_size + agent_shape
+        if n_agent and self._parent_batch(frames, key)[: len(lead)] == lead:
+            # [*E, T, *A, *F] -> [*E, *A, T, *F]: time moves behind the agent dims.
+            v = v.movedim(n_batch - 1, n_batch - 1 + n_agent)
+        elif n_agent:
+            # A shared entry [*E, T, *F]: the same value for every agent.
+            envs, n_time, feature = frames.batch_size[:-1], frames.batch_size[-1], v.shape[n_batch:]
+            v = v.reshape(*envs, *([1] * n_agent), n_time, *feature)
+            v = v.expand(*envs, *agent_shape, n_time, *feature)
+        return v.reshape(-1, *v.shape[n_batch + n_agent :])
+
     def _gather(self, work, seg_first, seg_last, seg_id, length, emit, n_seg, device) -> TensorDict:
         c = self.c
         first = seg_first[emit]
@@ -428,7 +471,8 @@ class SegmentBuilder:
         if value.numel() != n_frames:
             raise ValueError(
                 f"{key!r} must hold one flag per frame (shape [..., 1] or [...]), got {tuple(value.shape[1:])} "
-                "per frame"
+                "per frame; per-agent flags belong in their group's sub-tensordict "
+                "(batch [*E, T, n_agents])"
             )
         return value.reshape(n_frames).bool()
 

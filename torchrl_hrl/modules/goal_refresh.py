@@ -20,6 +20,7 @@ from torchrl.data import Composite, TensorSpec
 from torchrl.modules import AdditiveGaussianModule
 
 from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl.modules.networks import group_of, in_group
 
 __all__ = ["GoalRefresh", "make_goal_exploration"]
 
@@ -34,11 +35,15 @@ class GoalRefresh(TensorDictModuleBase):
 
     - refreshes the goal where ``step_count % c == 0`` (``step_count`` is 0 right after a
       reset, so every episode starts with a fresh goal), or everywhere when the input holds
-      no ``goal_key`` at all (e.g. a first call on a bare reset tensordict);
+      no ``goal_key`` at all (e.g. a first call on a bare reset tensordict). A counter with
+      fewer batch dims than the goal is broadcast over the goal's extra ones: with per-agent
+      goals ``(group, "goal")`` of batch ``[*B, n_agents]`` and TorchRL's shared root
+      ``step_count`` ``[*B, 1]``, every agent refreshes at the same steps;
     - passes the goal already in the tensordict through everywhere else (the env's goal
       transition has rolled it forward);
-    - writes the boolean refresh flag under ``refresh_key`` (shape ``[*B, 1]``), which the
-      high-level replay data uses to cut segments that start at refreshes.
+    - writes the boolean refresh flag under ``refresh_key`` (shape: the goal's batch then 1,
+      ``[*B, 1]`` or ``[*B, n_agents, 1]``), which the high-level replay data uses to cut
+      segments that start at refreshes.
 
     The high-level policy is evaluated on the whole batch and the result is kept only
     where a refresh happens: one batched call is simpler and cheaper than gathering the
@@ -66,7 +71,8 @@ class GoalRefresh(TensorDictModuleBase):
         step_count_key (NestedKey): the step counter written by
             :class:`~torchrl.envs.StepCounter`. Defaults to ``"step_count"``.
         refresh_key (NestedKey): where the refresh flag is written. Defaults to
-            ``"goal_refreshed"``.
+            ``"goal_refreshed"`` beside ``goal_key`` (``(group, "goal_refreshed")`` for a goal
+            ``(group, "goal")``).
 
     Raises:
         ValueError: if ``c`` is not a positive int, if ``goal_key`` is not among
@@ -101,7 +107,7 @@ class GoalRefresh(TensorDictModuleBase):
         *,
         goal_key: NestedKey = "goal",
         step_count_key: NestedKey = "step_count",
-        refresh_key: NestedKey = "goal_refreshed",
+        refresh_key: NestedKey | None = None,
     ):
         super().__init__()
         if not (hasattr(high_policy, "in_keys") and hasattr(high_policy, "out_keys")):
@@ -112,6 +118,9 @@ class GoalRefresh(TensorDictModuleBase):
         self.c = check_positive_int(c, "c")
         self.goal_key = check_key(goal_key, "goal_key")
         self.step_count_key = check_key(step_count_key, "step_count_key")
+        if refresh_key is None:
+            # Beside the goal: per-agent goals get per-agent flags in their group.
+            refresh_key = in_group(group_of([self.goal_key]), "goal_refreshed")
         self.refresh_key = check_key(refresh_key, "refresh_key")
         keys = {"goal_key": self.goal_key, "step_count_key": self.step_count_key,
                 "refresh_key": self.refresh_key}
@@ -145,14 +154,7 @@ class GoalRefresh(TensorDictModuleBase):
         # A shallow copy of the policy's inputs: its writes land there, not in `tensordict`.
         proposal = self.high_policy(tensordict.select(*self._high_in_keys))
         new_goal = proposal.get(self.goal_key)
-        lead = new_goal.shape[:-1]
-        if step_count.numel() != lead.numel():
-            raise ValueError(
-                f"{self.step_count_key!r} has shape {tuple(step_count.shape)}, which does not "
-                f"match the goal's batch shape {tuple(lead)} (expected [*B, 1] or [*B])"
-            )
-        # [*B, 1] so that it broadcasts over the goal's last dim.
-        refresh = (step_count % self.c == 0).reshape(*lead, 1)
+        refresh = self._refresh_flags(step_count, new_goal.shape[:-1])
         old_goal = tensordict.get(self.goal_key, None)
         if old_goal is None:
             # No goal yet (first call on a bare reset): everything starts with a fresh one.
@@ -168,6 +170,27 @@ class GoalRefresh(TensorDictModuleBase):
         tensordict.set(self.goal_key, goal)
         tensordict.set(self.refresh_key, refresh)
         return tensordict
+
+    def _refresh_flags(self, step_count: torch.Tensor, lead: torch.Size) -> torch.Tensor:
+        """``step_count % c == 0`` as ``[*lead, 1]`` flags, broadcast over the goal's extra dims.
+
+        The counter has the shape of its own batch ``[*B]`` (or ``[*B, 1]``, TorchRL's layout);
+        ``B`` must be a leading part of the goal's batch ``lead``: a root counter ``[*B, 1]``
+        then refreshes every agent's goal ``[*B, n_agents, goal_dim]`` at once.
+        """
+        shape = step_count.shape
+        candidates = [shape[:-1]] if shape and shape[-1] == 1 else []
+        candidates.append(shape)
+        counter_batch = next((b for b in candidates if lead[: len(b)] == b), None)
+        if counter_batch is None:
+            raise ValueError(
+                f"{self.step_count_key!r} has shape {tuple(shape)}, which does not lead the goal's "
+                f"batch shape {tuple(lead)} (expected [*B, 1] or [*B] with the goal's batch "
+                "[*B, ...], e.g. a root counter for per-agent goals)"
+            )
+        extra = len(lead) - len(counter_batch)
+        flags = (step_count % self.c == 0).reshape(*counter_batch, *([1] * extra), 1)
+        return flags.expand(*lead, 1).contiguous()
 
     def __repr__(self) -> str:
         return (
@@ -248,6 +271,7 @@ def make_goal_exploration(
         # AdditiveGaussianModule draws sigma * N(mean, std): put the per-dim scale in std.
         scale, std = 1.0, sigma_t.tolist()
     noise = AdditiveGaussianModule(
-        spec=goal_spec, sigma_init=scale, sigma_end=scale, std=std, action_key=goal_key
+        spec=goal_spec, sigma_init=scale, sigma_end=scale, std=std, action_key=goal_key,
+        device=leaf.device,
     )
     return TensorDictSequential(actor, noise)

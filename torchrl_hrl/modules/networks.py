@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import MLP, ValueOperator
@@ -63,15 +63,84 @@ class BoundedMLP(nn.Module):
         return out
 
 
-def spec_bounds(spec: Bounded) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(low, high)`` of one element of a Bounded spec (env batch dims dropped)."""
+def spec_bounds(spec: Bounded, batch_dims: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(low, high)`` of one env element of a Bounded spec: its env batch dims dropped.
+
+    With ``batch_dims=None`` every leading dim is dropped (the bounds of one action vector);
+    pass the env's number of batch dims to keep the dims that follow them, for example the
+    agent dim of a group's action spec ``[*B, n_agents, act_dim]``, so that every agent keeps
+    its own bounds (``[n_agents, act_dim]``).
+
+    Args:
+        spec (Bounded): the action (or goal) spec, with or without env batch dims.
+        batch_dims (int, optional): how many leading dims are env batch dims. Defaults to
+            ``None``: all but the last.
+
+    Raises:
+        TypeError: if ``spec`` is not Bounded.
+        ValueError: if ``batch_dims`` is out of range, or if the bounds differ along a
+            dropped dim (they would be lost: pass ``batch_dims`` to keep them).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> high = torch.tensor([[1.0], [2.0]])
+        >>> spec = Bounded(-high, high, shape=(2, 1))
+        >>> spec_bounds(spec.expand(4, 2, 1), batch_dims=1)[1]  # 4 envs, 2 agents
+        tensor([[1.],
+                [2.]])
+    """
     if not isinstance(spec, Bounded):
         raise TypeError(f"the output spec must be a Bounded spec, got {type(spec).__name__}")
-    # Drop any env batch dims: the bounds of one element.
     low, high = spec.space.low, spec.space.high
-    while low.ndim > 1:
-        low, high = low[0], high[0]
-    return low, high
+    if low.ndim == 0:
+        raise ValueError("the spec must have a feature dim (shape [..., dim]), got a scalar spec")
+    drop = low.ndim - 1 if batch_dims is None else batch_dims
+    if isinstance(drop, bool) or not isinstance(drop, int) or not 0 <= drop < low.ndim:
+        raise ValueError(
+            f"batch_dims must be an int in [0, {low.ndim - 1}] for a spec of shape "
+            f"{tuple(low.shape)}, got {batch_dims!r}"
+        )
+    flat_low, flat_high = low.reshape(-1, *low.shape[drop:]), high.reshape(-1, *high.shape[drop:])
+    if not ((flat_low == flat_low[0]).all() and (flat_high == flat_high[0]).all()):
+        raise ValueError(
+            f"the bounds of the spec of shape {tuple(low.shape)} differ along its first {drop} "
+            "dim(s), which spec_bounds drops; pass batch_dims (the env's batch dims) to keep "
+            "per-agent bounds"
+        )
+    return flat_low[0], flat_high[0]
+
+
+def group_of(keys: Sequence[NestedKey]) -> tuple[str, ...]:
+    """The namespace every key of ``keys`` lives in: their longest common parent (``()``: the root).
+
+    Outputs of a module follow their inputs there, so that per-agent inputs such as
+    ``("agents", "observation")`` give per-agent outputs such as
+    ``("agents", "state_action_value")``.
+
+    Examples:
+        >>> group_of([("agents", "observation"), ("agents", "action")])
+        ('agents',)
+        >>> group_of(["observation", ("agents", "action")])
+        ()
+    """
+    parents = [unravel_key(k) for k in keys]
+    parents = [(k,) if isinstance(k, str) else k for k in parents]
+    parents = [k[:-1] for k in parents]
+    if not parents:
+        return ()
+    common = parents[0]
+    for p in parents[1:]:
+        n = 0
+        while n < min(len(common), len(p)) and common[n] == p[n]:
+            n += 1
+        common = common[:n]
+    return common
+
+
+def in_group(group: tuple[str, ...], name: str) -> NestedKey:
+    """``name`` inside ``group`` (a plain str at the root)."""
+    return unravel_key((*group, name))
 
 
 def make_actor(
@@ -82,8 +151,24 @@ def make_actor(
     *,
     num_cells: Sequence[int] = (300, 300),
     observation_dims: Sequence[int] | None = None,
+    batch_dims: int | None = None,
 ) -> TensorDictModule:
     """A deterministic actor ``in_keys -> out_key`` squashed into ``spec``'s box.
+
+    The network is shared by every element of the input's batch (agents included); the box
+    is :func:`spec_bounds` of ``spec`` and broadcasts over the batch, so a group's action spec
+    with ``batch_dims`` (the env's batch dims) keeps each agent's own bounds.
+
+    Args:
+        in_keys (sequence of NestedKey): the inputs, concatenated on their last dim.
+        out_key (NestedKey): where the action is written.
+        spec (Bounded): the action box.
+        in_features (int): size of the concatenated inputs (after ``observation_dims``).
+
+    Keyword Args:
+        num_cells (sequence of int): hidden layer sizes. Defaults to ``(300, 300)``.
+        observation_dims (sequence of int, optional): indices kept from the first input.
+        batch_dims (int, optional): the env batch dims of ``spec`` (see :func:`spec_bounds`).
 
     Examples:
         >>> import torch
@@ -94,8 +179,9 @@ def make_actor(
         >>> td["action"].shape
         torch.Size([3, 2])
     """
-    low, high = spec_bounds(spec)
-    net = BoundedMLP(in_features, low.shape[-1], num_cells=num_cells, observation_dims=observation_dims, low=low, high=high)
+    low, high = spec_bounds(spec, batch_dims)
+    net = BoundedMLP(in_features, low.shape[-1], num_cells=num_cells,
+                     observation_dims=observation_dims, low=low, high=high)
     return TensorDictModule(net, in_keys=list(in_keys), out_keys=[out_key])
 
 
@@ -108,6 +194,10 @@ def make_critic(
 ) -> ValueOperator:
     """A state-action value ``Q(in_keys) -> "state_action_value"`` (the key TorchRL's losses read).
 
+    The value is written beside the inputs: at the root for root inputs, at
+    ``(group, "state_action_value")`` when every input lives in ``group`` (per-agent values
+    for per-agent inputs; point the loss's ``state_action_value`` key there).
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -115,7 +205,12 @@ def make_critic(
         >>> td = critic(TensorDict(observation=torch.zeros(3, 4), action=torch.zeros(3, 2), batch_size=[3]))
         >>> td["state_action_value"].shape
         torch.Size([3, 1])
+        >>> keys = [("agents", "observation"), ("agents", "action")]
+        >>> critic = make_critic(keys, 6, num_cells=(8,))
+        >>> critic.out_keys
+        [('agents', 'state_action_value')]
     """
     net = BoundedMLP(in_features, 1, num_cells=num_cells, observation_dims=observation_dims)
     # Explicit out key: ValueOperator would name it "state_value" when no in_key is "action".
-    return ValueOperator(net, in_keys=list(in_keys), out_keys=["state_action_value"])
+    out_key = in_group(group_of(in_keys), "state_action_value")
+    return ValueOperator(net, in_keys=list(in_keys), out_keys=[out_key])

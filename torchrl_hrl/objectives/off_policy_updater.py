@@ -117,23 +117,26 @@ class OffPolicyUpdater:
     def step(self, batch: TensorDictBase) -> TensorDictBase:
         """One update on ``batch``; returns the detached losses.
 
-        Raises FloatingPointError naming the update when a loss is not finite.
+        Raises FloatingPointError naming the update when a loss is not finite; the check runs
+        before the optimisers step, so the parameters, optimiser states and targets are left
+        as they were.
         """
         update_actor = self.num_updates % self.policy_delay == 0
         self.critic_optim.zero_grad(set_to_none=True)
         if update_actor:
             self.actor_optim.zero_grad(set_to_none=True)
         out = (self._full if update_actor else self._critic)(batch)
-        self.critic_optim.step()
-        if update_actor:
-            self.actor_optim.step()
         values = {k: v.item() for k, v in out.items()}
         if not all(math.isfinite(v) for v in values.values()):
+            self.critic_optim.zero_grad(set_to_none=True)
+            self.actor_optim.zero_grad(set_to_none=True)
             raise FloatingPointError(
                 f"{self.name or 'loss'}: non-finite loss at update {self.num_updates}: "
                 + ", ".join(f"{k}={v:.4g}" for k, v in values.items())
             )
+        self.critic_optim.step()
         if update_actor:
+            self.actor_optim.step()
             self.target_updater.step()
         self.num_updates += 1
         return out

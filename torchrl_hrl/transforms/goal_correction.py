@@ -23,6 +23,10 @@ from torchrl_hrl._checks import check_goal_dims, check_key
 __all__ = ["OffPolicyGoalCorrection"]
 
 
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
 def _bounds(value, size: int | None, name: str) -> torch.Tensor:
     """A 1-D float tensor of bounds (a scalar is kept 0-d when ``size`` is unknown)."""
     t = torch.as_tensor(value, dtype=torch.float32)
@@ -79,6 +83,11 @@ class OffPolicyGoalCorrection(Transform):
     while the optimiser may be updating the actor; use ``prefetch=None`` for exact
     reproducibility.
 
+    Per-agent keys (``observation_key=("agents", "observation")``, ``goal_key=("agents", "goal")``,
+    ``action_key=("agents", "action")``) work as they are: the segment and ``"next"`` keys
+    default to the same names under ``"segment"`` and ``"next"``, the diagnostics go to the
+    goal's group, and the low actor scores every row of the group's batch.
+
     Besides ``goal_key`` it writes, under ``correction_key``:
 
     - ``(correction_key, "index")`` ``[*B]`` int64: the winning candidate, 0 when the
@@ -104,14 +113,15 @@ class OffPolicyGoalCorrection(Transform):
         goal_key (NestedKey): ``g_t``, relabelled in place; also the key the low actor
             reads its goal from. Defaults to ``"goal"``.
         action_key (NestedKey): the key the low actor writes. Defaults to ``"action"``.
-        next_observation_key (NestedKey): ``s_{t+c}``. Defaults to ``("next", "observation")``.
+        next_observation_key (NestedKey): ``s_{t+c}``. Defaults to ``("next", *observation_key)``.
         segment_observation_key (NestedKey): ``[*B, c, obs_dim]`` states ``s_t .. s_{t+c-1}``.
-            Defaults to ``("segment", "observation")``.
+            Defaults to ``("segment", *observation_key)`` (where :class:`SegmentBuilder` puts them).
         segment_action_key (NestedKey): ``[*B, c, act_dim]`` low-level actions.
-            Defaults to ``("segment", "action")``.
+            Defaults to ``("segment", *action_key)``.
         segment_mask_key (NestedKey): ``[*B, c]`` (or ``[*B, c, 1]``) validity of each step.
             Defaults to ``("segment", "mask")``.
-        correction_key (NestedKey): namespace of the diagnostics. Defaults to ``"correction"``.
+        correction_key (NestedKey): namespace of the diagnostics. Defaults to ``"correction"``
+            beside ``goal_key`` (``(group, "correction")`` for a goal ``(group, "goal")``).
         generator (torch.Generator, optional): source of the Gaussian candidates; the
             global RNG if ``None``.
 
@@ -173,21 +183,38 @@ class OffPolicyGoalCorrection(Transform):
         observation_key: NestedKey = "observation",
         goal_key: NestedKey = "goal",
         action_key: NestedKey = "action",
-        next_observation_key: NestedKey = ("next", "observation"),
-        segment_observation_key: NestedKey = ("segment", "observation"),
-        segment_action_key: NestedKey = ("segment", "action"),
+        next_observation_key: NestedKey | None = None,
+        segment_observation_key: NestedKey | None = None,
+        segment_action_key: NestedKey | None = None,
         segment_mask_key: NestedKey = ("segment", "mask"),
-        correction_key: NestedKey = "correction",
+        correction_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
     ):
         self.observation_key = check_key(observation_key, "observation_key")
         self.goal_key = check_key(goal_key, "goal_key")
         self.action_key = check_key(action_key, "action_key")
-        self.next_observation_key = check_key(next_observation_key, "next_observation_key")
-        self.segment_observation_key = check_key(segment_observation_key, "segment_observation_key")
-        self.segment_action_key = check_key(segment_action_key, "segment_action_key")
+        # The defaults follow the keys they derive from (SegmentBuilder's layout), so per-agent
+        # keys such as ("agents", "observation") need no other argument.
+        obs, act, goal = map(_as_tuple, (self.observation_key, self.action_key, self.goal_key))
+        defaults = {
+            "next_observation_key": ("next", *obs),
+            "segment_observation_key": ("segment", *obs),
+            "segment_action_key": ("segment", *act),
+            "correction_key": (*goal[:-1], "correction"),
+        }
+        given = {
+            "next_observation_key": next_observation_key,
+            "segment_observation_key": segment_observation_key,
+            "segment_action_key": segment_action_key,
+            "correction_key": correction_key,
+        }
+        keys = {name: check_key(defaults[name] if key is None else key, name)
+                for name, key in given.items()}
+        self.next_observation_key = keys["next_observation_key"]
+        self.segment_observation_key = keys["segment_observation_key"]
+        self.segment_action_key = keys["segment_action_key"]
         self.segment_mask_key = check_key(segment_mask_key, "segment_mask_key")
-        correction_key = check_key(correction_key, "correction_key")
+        correction_key = keys["correction_key"]
         as_tuple = correction_key if isinstance(correction_key, tuple) else (correction_key,)
         self.index_key = as_tuple + ("index",)
         self.log_prob_gain_key = as_tuple + ("log_prob_gain",)

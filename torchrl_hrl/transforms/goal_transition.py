@@ -44,6 +44,24 @@ def _reset_mask(tensordict: TensorDictBase, key: NestedKey, like: torch.Tensor) 
     return None
 
 
+def _set_spec(target: Composite, key: NestedKey, leaf: TensorSpec, layout: Composite) -> None:
+    """``target[key] = leaf``, creating missing parents with the shapes they have in ``layout``.
+
+    A group of per-agent entries has batch ``[*B, n_agents]``; a parent made implicitly by
+    ``target[key] = leaf`` would get ``target``'s shape ``[*B]`` instead.
+    """
+    parts = _as_tuple(key)
+    node = target
+    for depth, name in enumerate(parts[:-1], start=1):
+        if name not in node.keys():
+            prefix = unravel_key(parts[:depth])
+            like = layout[prefix] if prefix in layout.keys(True) else None
+            shape = like.shape if isinstance(like, Composite) else node.shape
+            node[name] = Composite(shape=shape, device=node.device)
+        node = node[name]
+    node[parts[-1]] = leaf
+
+
 class _GoalConditionedTransform(Transform):
     """Shared plumbing of the transforms that compare ``s + g`` with ``s'`` on ``goal_dims``.
 
@@ -200,6 +218,12 @@ class GoalTransition(_GoalConditionedTransform):
       It is not put in the action spec: ``env.rand_action`` would then overwrite the
       carried-over goal with noise at every step, and ``env.action_key`` would stop being unique.
 
+    Keys may be nested, and per-agent data works as TorchRL's multi-agent envs lay it out:
+    with ``observation_key=("agents", "observation")`` (batch ``[*B, n_agents]``) and
+    ``goal_key=("agents", "goal")`` every agent carries its own goal, the goal's specs are
+    declared inside the group with the group's shape, and a root ``"_reset"`` zeroes the goals
+    of every agent of the envs being reset.
+
     Args:
         goal_dims (sequence of int): indices into the last dim of the observation that the
             goal lives on; the goal has ``len(goal_dims)`` entries. HIRO uses the position
@@ -322,7 +346,9 @@ class GoalTransition(_GoalConditionedTransform):
         state_spec = input_spec["full_state_spec"]
         if state_spec is None:
             state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
-        state_spec[self.goal_key] = self._goal_spec_for(self.parent.full_observation_spec)
+        observation_spec = self.parent.full_observation_spec
+        goal_spec = self._goal_spec_for(observation_spec)
+        _set_spec(state_spec, self.goal_key, goal_spec, observation_spec)
         input_spec["full_state_spec"] = state_spec
         return input_spec
 

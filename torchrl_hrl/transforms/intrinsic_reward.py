@@ -11,13 +11,15 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Composite, Unbounded
 
 from torchrl_hrl._checks import check_key
 from torchrl_hrl.transforms.goal_transition import (
     GoalTransition,
+    _as_tuple,
     _GoalConditionedTransform,
+    _set_spec,
 )
 
 __all__ = ["IntrinsicReward"]
@@ -60,7 +62,9 @@ class IntrinsicReward(_GoalConditionedTransform):
         observation_key (NestedKey, optional): the state entry. Defaults to ``"observation"``.
         goal_key (NestedKey, optional): the goal entry. Defaults to ``"goal"``.
         out_key (NestedKey, optional): where the reward is written (under ``"next"``).
-            Defaults to ``"intrinsic_reward"``; it may not be one of the env's reward or done keys.
+            Defaults to ``"intrinsic_reward"`` beside ``observation_key`` (``(group,
+            "intrinsic_reward")`` for per-agent observations ``(group, "observation")``); it may
+            not be one of the env's reward or done keys.
 
     Examples:
         >>> import torch
@@ -103,8 +107,12 @@ class IntrinsicReward(_GoalConditionedTransform):
         scale: float = 1.0,
         observation_key: NestedKey = "observation",
         goal_key: NestedKey = "goal",
-        out_key: NestedKey = "intrinsic_reward",
+        out_key: NestedKey | None = None,
     ):
+        if out_key is None:
+            # Beside the observation: per-agent observations get per-agent rewards in their group.
+            out_key = unravel_key((*_as_tuple(check_key(observation_key, "observation_key"))[:-1],
+                                   "intrinsic_reward"))
         out_key = check_key(out_key, "out_key")
         super().__init__(
             goal_dims, observation_key=observation_key, goal_key=goal_key, out_keys=[out_key]
@@ -162,12 +170,14 @@ class IntrinsicReward(_GoalConditionedTransform):
             input_spec["full_action_spec"].keys(True, True)
         )
         if self.goal_key not in declared:
-            obs_spec = self._observation_leaf_spec(self.parent.full_observation_spec)
-            state_spec[self.goal_key] = Unbounded(
+            observation_spec = self.parent.full_observation_spec
+            obs_spec = self._observation_leaf_spec(observation_spec)
+            goal_spec = Unbounded(
                 shape=(*obs_spec.shape[:-1], self.goal_size),
                 dtype=self._goal_dtype(obs_spec.dtype),
                 device=obs_spec.device,
             )
+            _set_spec(state_spec, self.goal_key, goal_spec, observation_spec)
         input_spec["full_state_spec"] = state_spec
         return input_spec
 
