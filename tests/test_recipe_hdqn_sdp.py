@@ -1,4 +1,4 @@
-"""recipes/hdqn_sdp.py: smoke run, same-seed determinism, resume, bad presets."""
+"""recipes/hdqn_sdp.py: smoke run, same-seed determinism, resume, bad input, TensorBoard path."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ recipe = load_recipe("hdqn_sdp")
 
 def tiny(out, **overrides):
     args = ["--preset", "smoke", "--out", str(out), "--num-seeds", "1", "--total-frames", "800",
-            "--warmup-frames", "200", "--log-every", "400", "--eval-episodes", "50"]
+            "--warmup-frames", "200", "--eval-every", "400", "--eval-episodes", "50"]
     args += cli_flags(overrides)
     return recipe.parse_config(args)
 
@@ -22,7 +22,8 @@ def test_smoke_preset_writes_everything(tmp_path):
     out = tmp_path / "smoke"
     run_smoke("hdqn_sdp", out)
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "reward_curve.png",
-                 "hdqn/seed0/metrics.csv", "dqn/seed1/metrics.csv"):
+                 "hdqn/seed0/metrics.csv", "hdqn/seed0/checkpoint.pt", "hdqn/seed0/policy.pt",
+                 "dqn/seed1/metrics.csv"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["seeds"] == [0, 1]
@@ -31,34 +32,54 @@ def test_smoke_preset_writes_everything(tmp_path):
         assert 0.0 <= summary[f"train/{name}_episode_reward_mean"] <= 1.0
         assert summary[f"time/{name}_wall_seconds"] > 0
     assert "eval/hdqn_episode_reward_mean" in rows(out / "metrics.csv")[0]
-    assert "train/eps_meta" in rows(out / "hdqn" / "seed0" / "metrics.csv")[0]
+    per_batch = rows(out / "hdqn" / "seed0" / "metrics.csv")
+    assert "train/eps_meta" in per_batch[0]
+    assert len(per_batch) == 4_000 // 16  # a row per collector batch
+    assert sum(1 for r in per_batch if r["eval/episode_reward"]) == 4  # every 1000 frames
 
 
 def test_same_seed_same_metrics(tmp_path):
     a = recipe.main(tiny(tmp_path / "a"))
     b = recipe.main(tiny(tmp_path / "b"))
     for sub in ("metrics.csv", "hdqn/seed0/metrics.csv", "dqn/seed0/metrics.csv"):
-        assert without_time(rows(tmp_path / "a" / sub)) == without_time(rows(tmp_path / "b" / sub)), sub
+        a_rows, b_rows = rows(tmp_path / "a" / sub), rows(tmp_path / "b" / sub)
+        assert without_time(a_rows) == without_time(b_rows), sub
     assert a["train/hdqn_episode_reward_mean"] == b["train/hdqn_episode_reward_mean"]
-    recipe.main(tiny(tmp_path / "c", seed=1))
-    assert without_time(rows(tmp_path / "c" / "hdqn/seed1/metrics.csv")) != without_time(rows(tmp_path / "a" / "hdqn/seed0/metrics.csv"))
+    recipe.main(tiny(tmp_path / "c", seed=1, agents="hdqn"))
+    assert (without_time(rows(tmp_path / "c" / "hdqn/seed1/metrics.csv"))
+            != without_time(rows(tmp_path / "a" / "hdqn/seed0/metrics.csv")))
 
 
-def test_resume_skips_finished_runs(tmp_path):
+def test_resume_skips_finished_runs_and_continues_longer_ones(tmp_path):
     out = tmp_path / "run"
     first = recipe.main(tiny(out, agents="hdqn"))
     again = recipe.main(tiny(out, agents="hdqn", resume=True))
     assert again["train/hdqn_episode_reward_mean"] == first["train/hdqn_episode_reward_mean"]
     assert again["time/hdqn_wall_seconds"] == first["time/hdqn_wall_seconds"]  # not retrained
+    longer = recipe.main(tiny(out, agents="hdqn", resume=True, total_frames=1_200))
+    assert longer["frames"] == 1_200
+    frames = [float(r["frames"]) for r in rows(out / "hdqn" / "seed0" / "metrics.csv")]
+    assert frames == sorted(set(frames)) and frames[-1] == 1_200  # continued, no duplicated rows
 
 
-def test_resume_without_checkpoint_fails_clearly(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+def test_bad_input_is_refused_in_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="nothing to resume"):
         recipe.main(tiny(tmp_path / "empty", resume=True))
-
-
-def test_bad_preset_and_agent_are_rejected():
     with pytest.raises(SystemExit, match="--preset must be one of"):
         recipe.parse_config(["--preset", "huge"])
     with pytest.raises(SystemExit, match="--agents"):
         recipe.parse_config(["--agents", "ppo"])
+    with pytest.raises(SystemExit, match="--frames-per-batch must be a multiple"):
+        recipe.parse_config(["--frames-per-batch", "20"])
+    with pytest.raises(SystemExit, match="--device"):
+        recipe.parse_config(["--device", "not_a_device"])
+    assert recipe.parse_config(["--device", "cpu"]).device == "cpu"
+
+
+def test_tensorboard_events_go_to_each_run_folder(tmp_path):
+    pytest.importorskip("tensorboard")
+    out = tmp_path / "tb"
+    recipe.main(tiny(out, agents="hdqn", logger="tensorboard", total_frames=400))
+    run = out / "hdqn" / "seed0"
+    assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
+    assert not (run / "hdqn").exists()  # the old doubled path hdqn/seed0/hdqn/seed0

@@ -18,6 +18,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, EGreedyModule, QValueModule
 
 from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl.transforms.goal_reached import _to_lead
 
 __all__ = ["GoalAdaptiveEGreedy", "MetaControllerStep", "make_meta_controller"]
 
@@ -30,6 +31,9 @@ class MetaControllerStep(TensorDictModuleBase):
     reached the goal: the :class:`~torchrl_hrl.transforms.goal_reached.GoalReached` flag that
     ``step_mdp`` carried to the root), or everywhere when the input holds no goal. The flag is
     written under ``refresh_key`` (``[*B, 1]`` bool) and the goal is cast to ``goal_dtype``.
+    Per-agent goals (``goal_key=("agents", "goal")``, batch ``[*B, n_agents]``) are refreshed per
+    agent: a root flag such as InitTracker's ``"is_init"`` (``[*B, 1]``) applies to every agent of
+    its env, a group flag to its agent, and the refresh flag has the goals' batch.
 
     Args:
         meta_policy (TensorDictModuleBase): writes ``goal_key`` (e.g. :func:`make_meta_controller`
@@ -82,14 +86,15 @@ class MetaControllerStep(TensorDictModuleBase):
         self.out_keys = [self.goal_key, self.refresh_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        lead = tensordict.batch_size
-        proposal = self.meta_policy(tensordict.select(*self._meta_in)).get(self.goal_key).to(self.goal_dtype)
+        proposal = self.meta_policy(tensordict.select(*self._meta_in)).get(self.goal_key)
+        proposal = proposal.to(self.goal_dtype)
+        lead = proposal.shape[:-1]  # per agent for a group's goals
         old = tensordict.get(self.goal_key, None)
         refresh = torch.zeros((*lead, 1), dtype=torch.bool, device=proposal.device)
         for key in (self.init_key, self.reached_key):
             flag = tensordict.get(key, None)
             if flag is not None:
-                refresh = refresh | flag.reshape(*lead, 1).bool()
+                refresh = refresh | _to_lead(flag, lead, key).bool()
         if old is None:
             refresh = torch.ones_like(refresh)
             goal = proposal
@@ -107,7 +112,8 @@ class GoalAdaptiveEGreedy(EGreedyModule):
     :class:`~torchrl.modules.EGreedyModule`); for a goal whose running success rate (over the
     options that pursued it, an exponential average with rate ``success_rate_alpha``) exceeds
     ``success_threshold`` (the paper: 90 %), ε is ``eps_end`` right away. Feed the outcomes of
-    finished options through :meth:`record`. The goal is read as a one-hot (or index) ``goal_key``.
+    finished options through :meth:`record`. The goal is read as a one-hot (or index) ``goal_key``;
+    exploration is drawn once per goal, i.e. per agent for a group's goals.
 
     Examples:
         >>> import torch
@@ -177,7 +183,7 @@ class GoalAdaptiveEGreedy(EGreedyModule):
             return tensordict
         action = tensordict.get(self.action_key)
         eps = self.epsilon(tensordict.get(self.goal_key))
-        cond = torch.rand(tensordict.shape, device=action.device) < eps.reshape(tensordict.shape)
+        cond = torch.rand(eps.shape, device=action.device) < eps  # one draw per goal (per agent)
         cond = cond.reshape(*cond.shape, *([1] * (action.ndim - cond.ndim)))
         spec = self.spec[self.action_key]
         if spec.shape != action.shape:
@@ -190,11 +196,30 @@ def make_meta_controller(
     in_keys: Sequence[NestedKey], in_features: int, num_goals: int, *, goal_key: NestedKey = "goal",
     num_cells: Sequence[int] = (64,),
 ) -> TensorDictSequential:
-    """``Q2(s, g)``: an MLP over ``in_keys`` and a one-hot :class:`~torchrl.modules.QValueModule` writing ``goal_key``."""
+    """``Q2(s, g)``: an MLP over ``in_keys`` and a one-hot :class:`~torchrl.modules.QValueModule`
+    writing ``goal_key``.
+
+    The Q-values go next to the goal: ``"action_value"`` and ``"chosen_action_value"`` in the
+    goal's sub-tensordict (``("agents", "action_value")`` for ``goal_key=("agents", "goal")``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> q = make_meta_controller([("agents", "observation")], 3, 4, goal_key=("agents", "goal"),
+        ...                          num_cells=(8,))
+        >>> agents = TensorDict(observation=torch.zeros(2, 5, 3), batch_size=[2, 5])
+        >>> td = q(TensorDict(agents=agents, batch_size=[2]))
+        >>> td["agents", "goal"].shape, td["agents", "action_value"].shape
+        (torch.Size([2, 5, 4]), torch.Size([2, 5, 4]))
+    """
     goal_key = check_key(goal_key, "goal_key")
+    group = () if isinstance(goal_key, str) else goal_key[:-1]
+    action_value, chosen = (unravel_key((*group, name))
+                            for name in ("action_value", "chosen_action_value"))
     net = MLP(in_features=in_features, out_features=check_positive_int(num_goals, "num_goals"),
               num_cells=list(num_cells), activation_class=nn.ReLU)
     return TensorDictSequential(
-        TensorDictModule(net, in_keys=list(in_keys), out_keys=["action_value"]),
-        QValueModule(action_space="one-hot", out_keys=[goal_key, "action_value", "chosen_action_value"]),
+        TensorDictModule(net, in_keys=list(in_keys), out_keys=[action_value]),
+        QValueModule(action_space="one-hot", action_value_key=action_value,
+                     out_keys=[goal_key, action_value, chosen]),
     )

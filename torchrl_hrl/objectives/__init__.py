@@ -2,7 +2,7 @@
 
 from torchrl_hrl.objectives.gcsl import GCSLLoss
 from torchrl_hrl.objectives.hac import BoundedTD0Estimator, HACLoss, make_hac_critic
-from torchrl_hrl.objectives.hdqn import HDQNLoss, OptionTransitionBuilder
+from torchrl_hrl.objectives.hdqn import HDQNLoss, OptionTransitions
 from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
 from torchrl_hrl.objectives.reinforce_baseline import (
     ReinforceOptimalBaselineLoss,
@@ -16,7 +16,7 @@ __all__ = [
     "HACLoss",
     "HDQNLoss",
     "OffPolicyUpdater",
-    "OptionTransitionBuilder",
+    "OptionTransitions",
     "ReinforceOptimalBaselineLoss",
     "TileQLearning",
     "make_hac_critic",

@@ -8,7 +8,7 @@ from torchrl_hrl.transforms.discriminator_reward import (
     imitation_reward,
 )
 from torchrl_hrl.transforms.goal_correction import OffPolicyGoalCorrection
-from torchrl_hrl.transforms.goal_reached import GoalReached, goal_equals
+from torchrl_hrl.transforms.goal_reached import GoalReached, OptionTracker, goal_equals
 from torchrl_hrl.transforms.goal_transition import GoalTransition
 from torchrl_hrl.transforms.intrinsic_reward import IntrinsicReward
 from torchrl_hrl.transforms.tile_coding import TileCoder, TileCoding
@@ -21,6 +21,7 @@ __all__ = [
     "GoalTransition",
     "IntrinsicReward",
     "OffPolicyGoalCorrection",
+    "OptionTracker",
     "TileCoder",
     "TileCoding",
     "goal_equals",

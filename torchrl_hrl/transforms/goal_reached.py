@@ -1,4 +1,8 @@
-"""h-DQN's termination predicate: intrinsic reward 1 and the end of an option when the goal is reached.
+"""h-DQN's internal critic and options: intrinsic reward 1 and an option's end at its goal.
+
+:class:`GoalReached` is the termination predicate; :class:`OptionTracker` keeps the option in
+progress (its start and its extrinsic return) in the env, so that each frame that ends an option
+holds the meta-controller's transition.
 
 Paper: Kulkarni, Narasimhan, Saeedi, Tenenbaum, "Hierarchical Deep Reinforcement Learning:
 Integrating Temporal Abstraction and Intrinsic Motivation" (NeurIPS 2016),
@@ -17,9 +21,22 @@ from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_hrl._checks import check_key
-from torchrl_hrl.transforms.goal_transition import _reset_mask
+from torchrl_hrl.transforms.goal_transition import _reset_mask, _set_spec
 
-__all__ = ["GoalReached", "goal_equals"]
+__all__ = ["GoalReached", "OptionTracker", "goal_equals"]
+
+
+def _set_reset_entries(tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase,
+                       fresh: dict[NestedKey, torch.Tensor]) -> TensorDictBase:
+    """Writes the ``fresh`` values of a reset; on a partial reset the others keep their entries."""
+    for key, value in fresh.items():
+        previous = tensordict.get(key, None) if tensordict is not None else None
+        if previous is not None:
+            mask = _reset_mask(tensordict, key, value)
+            if mask is not None and not mask.all():
+                value = torch.where(mask, value, previous.to(value.dtype))
+        tensordict_reset.set(key, value)
+    return tensordict_reset
 
 
 def goal_equals(observation: torch.Tensor, goal: torch.Tensor, atol: float = 0.0) -> torch.Tensor:
@@ -135,9 +152,10 @@ class GoalReached(Transform):
             raise ValueError(f"atol must be >= 0, got {atol!r}")
         if goal_spec is not None and (not isinstance(goal_spec, TensorSpec) or isinstance(goal_spec, Composite)):
             raise TypeError(f"goal_spec must be a leaf TensorSpec, got {type(goal_spec).__name__}")
+        out_keys = [keys["reward_key"], keys["reached_key"]]
         super().__init__(
             in_keys=[keys["observation_key"], keys["goal_key"]],
-            out_keys=[keys["reward_key"], keys["reached_key"]],
+            out_keys=[*out_keys, keys["goal_key"]] if carry_goal else out_keys,
         )
         self.observation_key = keys["observation_key"]
         self.goal_key = keys["goal_key"]
@@ -214,15 +232,7 @@ class GoalReached(Transform):
         }
         if self.carry_goal:
             fresh[self.goal_key] = self._goal_spec_for(self.parent.full_observation_spec).zero()
-        for key, value in fresh.items():
-            previous = tensordict.get(key, None) if tensordict is not None else None
-            if previous is not None:
-                mask = _reset_mask(tensordict, key, value)
-                if mask is not None and not mask.all():
-                    # Partial reset of a batched env: the others keep their entries.
-                    value = torch.where(mask, value, previous.to(value.dtype))
-            tensordict_reset.set(key, value)
-        return tensordict_reset
+        return _set_reset_entries(tensordict, tensordict_reset, fresh)
 
     def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
         return self._reset(tensordict, tensordict_reset)
@@ -273,7 +283,8 @@ class GoalReached(Transform):
             state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
         declared = set(state_spec.keys(True, True)) | set(input_spec["full_action_spec"].keys(True, True))
         if self.goal_key not in declared:
-            state_spec[self.goal_key] = self._goal_spec_for(self.parent.full_observation_spec)
+            observation_spec = self.parent.full_observation_spec
+            _set_spec(state_spec, self.goal_key, self._goal_spec_for(observation_spec), observation_spec)
         input_spec["full_state_spec"] = state_spec
         return input_spec
 
@@ -281,3 +292,208 @@ class GoalReached(Transform):
         pred = "equality" if self.predicate is None else getattr(self.predicate, "__name__", repr(self.predicate))
         return (f"{type(self).__name__}(predicate={pred}, observation_key={self.observation_key!r}, "
                 f"goal_key={self.goal_key!r}, reward_key={self.reward_key!r}, reached_key={self.reached_key!r})")
+
+
+class OptionTracker(Transform):
+    """Keeps h-DQN's option in progress in the env: where it started and the reward it earned.
+
+    An option starts at a step whose ``refresh_key`` is True (the meta-controller chose a new goal
+    there: :class:`~torchrl_hrl.modules.MetaControllerStep` writes the flag) and ends at the first
+    step whose ``("next", reached_key)`` (:class:`GoalReached`, which must come earlier in the
+    transforms) or ``("next", done_key)`` is True. On every step this transform writes under
+    ``"next"``:
+
+    * ``start_key``: the observation the option started from, ``s_t``;
+    * ``return_key``: the extrinsic reward summed over the option up to this step included,
+      ``sum_{t'=t}^{t+N} f_{t'}``;
+    * ``option_terminated_key`` (goal reached or env terminated) and ``option_done_key`` (goal
+      reached or env done): the end of the controller's episode, read by its loss;
+    * ``refresh_key`` = False: the goal that ``step_mdp`` carries to the next step was not chosen
+      there (the policy sets it where it chooses one).
+
+    A frame whose ``("next", option_done_key)`` is True therefore holds the whole
+    meta-controller transition of the option it ends, ``(("next", start_key), goal,
+    ("next", return_key), ("next", observation_key))``
+    (:class:`~torchrl_hrl.objectives.hdqn.OptionTransitions` lays it out). The start and the
+    running return are carried from step to step by ``step_mdp`` and declared in the state spec,
+    as :class:`~torchrl.envs.RewardSum` does with its episode reward, so batched envs forward them
+    to their workers; a reset sets them to the reset observation and zero, through the reset mask.
+
+    Per-agent data works as TorchRL's multi-agent envs lay it out: with a group observation
+    (``[*B, n_agents, d]``) every agent has its own option; flags and rewards of the shared root
+    (``[*B, 1]``) are broadcast to the agents.
+
+    Keyword Args:
+        observation_key (NestedKey): the meta-controller's input. Defaults to ``"observation"``.
+        refresh_key (NestedKey): True where the policy chose a new goal. Defaults to
+            ``"goal_refreshed"``.
+        reached_key (NestedKey): under ``"next"``, True where the goal was reached. Defaults to
+            ``"goal_reached"``.
+        reward_key (NestedKey, optional): the extrinsic reward under ``"next"``. Defaults to the
+            env's ``reward_key``.
+        done_key / terminated_key (NestedKey): the env's flags under ``"next"``. Default to
+            ``"done"`` and ``"terminated"``.
+        start_key, return_key, option_terminated_key, option_done_key (NestedKey): the outputs.
+            Default to ``"option_start_observation"``, ``"option_return"``,
+            ``"option_terminated"`` and ``"option_done"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from torchrl.envs.utils import check_env_specs, step_mdp
+        >>> from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv
+        >>> env = TransformedEnv(StochasticDecisionEnv(batch_size=[2], start=4),
+        ...                      Compose(GoalReached(), OptionTracker()))
+        >>> check_env_specs(env)
+        >>> td = env.reset()  # both chains in s4
+        >>> td["goal"] = torch.eye(6)[[1, 0]]  # goals s2 and s1, chosen now:
+        >>> td["goal_refreshed"] = torch.ones(2, 1, dtype=torch.bool)
+        >>> td["action"] = torch.tensor([[1.0, 0.0], [1.0, 0.0]])  # "left", always
+        >>> td = step_mdp(env.step(td), exclude_action=False)  # s3; goal_refreshed is False now
+        >>> td = step_mdp(env.step(td), exclude_action=False)  # s2: chain 0 reached its goal
+        >>> td["option_start_observation"].argmax(-1), td["option_done"].squeeze(-1)
+        (tensor([3, 3]), tensor([ True, False]))
+        >>> out = env.step(td)["next"]  # s1: the env is done, s1 pays 0.01
+        >>> out["option_return"].squeeze(-1), out["option_done"].squeeze(-1)
+        (tensor([0.0100, 0.0100]), tensor([True, True]))
+    """
+
+    def __init__(
+        self,
+        *,
+        observation_key: NestedKey = "observation",
+        refresh_key: NestedKey = "goal_refreshed",
+        reached_key: NestedKey = "goal_reached",
+        reward_key: NestedKey | None = None,
+        done_key: NestedKey = "done",
+        terminated_key: NestedKey = "terminated",
+        start_key: NestedKey = "option_start_observation",
+        return_key: NestedKey = "option_return",
+        option_terminated_key: NestedKey = "option_terminated",
+        option_done_key: NestedKey = "option_done",
+    ):
+        given = dict(observation_key=observation_key, refresh_key=refresh_key,
+                     reached_key=reached_key, done_key=done_key, terminated_key=terminated_key,
+                     start_key=start_key, return_key=return_key,
+                     option_terminated_key=option_terminated_key, option_done_key=option_done_key)
+        keys = {name: check_key(value, name) for name, value in given.items()}
+        self._given_reward_key = None if reward_key is None else check_key(reward_key, "reward_key")
+        outputs = [keys[k] for k in ("start_key", "return_key", "option_terminated_key",
+                                     "option_done_key")]
+        inputs = [keys[k] for k in ("observation_key", "refresh_key", "reached_key", "done_key",
+                                    "terminated_key")]
+        if len(set(outputs)) != len(outputs) or set(outputs) & {*inputs, self._given_reward_key}:
+            raise ValueError(f"OptionTracker: the output keys {outputs} must differ from each "
+                             f"other and from the inputs {inputs + [self._given_reward_key]}")
+        super().__init__(in_keys=inputs, out_keys=[*outputs, keys["refresh_key"]])
+        for name, key in keys.items():
+            setattr(self, name, key)
+
+    @property
+    def reward_key(self) -> NestedKey:
+        """The extrinsic reward: the one given, else the env's ``reward_key``."""
+        if self._given_reward_key is not None:
+            return self._given_reward_key
+        return self.parent.reward_key if self.parent is not None else "reward"
+
+    # ---------------------------------------------------------------- env hooks
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key)
+        lead = obs.shape[:-1]
+        refresh = _to_lead(self._entry(tensordict, self.refresh_key), lead, self.refresh_key).bool()
+        start = self._entry(tensordict, self.start_key)
+        earned = self._entry(tensordict, self.return_key)
+        nxt = {key: _to_lead(next_tensordict.get(key), lead, key)
+               for key in (self.reward_key, self.reached_key, self.done_key, self.terminated_key)}
+        reached = nxt[self.reached_key]
+        earned = torch.where(refresh, torch.zeros_like(earned), earned) + nxt[self.reward_key]
+        next_tensordict.set(self.start_key, torch.where(refresh, obs, start))
+        next_tensordict.set(self.return_key, earned)
+        next_tensordict.set(self.option_terminated_key, reached | nxt[self.terminated_key])
+        next_tensordict.set(self.option_done_key, reached | nxt[self.done_key])
+        next_tensordict.set(self.refresh_key, torch.zeros_like(refresh))
+        return next_tensordict
+
+    def _entry(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            what = ("the policy must write it before env.step (MetaControllerStep does)"
+                    if key == self.refresh_key
+                    else "it is carried from the reset: reset the env first")
+            raise KeyError(f"OptionTracker: no {key!r} entry at step time; {what}")
+        return value
+
+    def _reset(self, tensordict: TensorDictBase,
+               tensordict_reset: TensorDictBase) -> TensorDictBase:
+        obs = tensordict_reset.get(self.observation_key)
+        flag = torch.zeros((*obs.shape[:-1], 1), dtype=torch.bool, device=obs.device)
+        dtype = self.parent.full_reward_spec[self.reward_key].dtype
+        fresh = {self.start_key: obs,
+                 self.return_key: torch.zeros(flag.shape, dtype=dtype, device=obs.device),
+                 self.option_terminated_key: flag, self.option_done_key: flag,
+                 self.refresh_key: flag}
+        return _set_reset_entries(tensordict, tensordict_reset, fresh)
+
+    def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
+        return self._reset(tensordict, tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(
+            "OptionTracker carries the option in progress from step to step: it runs inside an env "
+            "(TransformedEnv, a collector's env), not on stored transitions"
+        )
+
+    # ---------------------------------------------------------------- specs
+    def _leaves(self, observation_spec: Composite) -> dict[NestedKey, TensorSpec]:
+        """The specs of the outputs, from the observation and reward specs they derive from."""
+        keys = list(observation_spec.keys(True, True))
+        for name in ("observation_key", "reached_key"):
+            if getattr(self, name) not in keys:
+                hint = "; put GoalReached before OptionTracker" if name == "reached_key" else ""
+                raise ValueError(f"OptionTracker: {name}={getattr(self, name)!r} is not in the "
+                                 f"env's observation spec{hint}; available keys are {keys}")
+        reward_specs = self.parent.full_reward_spec
+        if self.reward_key not in reward_specs.keys(True, True):
+            raise ValueError(f"OptionTracker: reward_key={self.reward_key!r} is not a reward of "
+                             f"the env; its rewards are {list(reward_specs.keys(True, True))}")
+        obs_spec = observation_spec[self.observation_key]
+        shape, device = (*obs_spec.shape[:-1], 1), obs_spec.device
+        flag = Categorical(2, shape=shape, dtype=torch.bool, device=device)
+        dtype = reward_specs[self.reward_key].dtype
+        return {self.start_key: obs_spec.clone(),
+                self.return_key: Unbounded(shape=shape, dtype=dtype, device=device),
+                self.option_terminated_key: flag, self.option_done_key: flag.clone(),
+                self.refresh_key: flag.clone()}
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key, leaf in self._leaves(observation_spec).items():
+            _set_spec(observation_spec, key, leaf, observation_spec)
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        state_spec = input_spec["full_state_spec"]
+        if state_spec is None:
+            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        observation_spec = self.parent.full_observation_spec
+        leaves = self._leaves(observation_spec)
+        declared = {*state_spec.keys(True, True), *input_spec["full_action_spec"].keys(True, True)}
+        for key in (self.start_key, self.return_key, self.refresh_key):
+            if key not in declared:
+                _set_spec(state_spec, key, leaves[key], observation_spec)
+        input_spec["full_state_spec"] = state_spec
+        return input_spec
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(observation_key={self.observation_key!r}, "
+                f"refresh_key={self.refresh_key!r}, reached_key={self.reached_key!r}, "
+                f"start_key={self.start_key!r}, return_key={self.return_key!r})")
+
+
+def _to_lead(value: torch.Tensor, lead: torch.Size, key: NestedKey) -> torch.Tensor:
+    """A ``[*P, 1]`` flag or reward as ``[*lead, 1]``, ``P`` a leading part of ``lead``: a root
+    entry (shared done flags, an episode start) next to per-agent ones."""
+    prefix = value.shape[:-1]
+    if value.shape[-1:] != (1,) or tuple(lead[: len(prefix)]) != tuple(prefix):
+        raise ValueError(f"{key!r} has shape {tuple(value.shape)}; expected [*B, 1] with [*B] a "
+                         f"leading part of the batch {tuple(lead)}")
+    return value.reshape(*prefix, *([1] * (len(lead) - len(prefix))), 1).expand(*lead, 1)
