@@ -14,6 +14,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
 from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl.transforms.goal_transition import _set_spec
 
 __all__ = ["DelayedReward"]
 
@@ -183,8 +184,11 @@ class DelayedReward(Transform):
         state_spec = input_spec["full_state_spec"]
         if state_spec is None:
             state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        observation_spec = input_spec.get("full_observation_spec", None) if self.parent is None else \
+            self.parent.full_observation_spec
         for key, spec in self._state_specs().items():
-            state_spec[key] = spec
+            # A group's entries need the group's [*B, n_agents] shape, not the root's.
+            _set_spec(state_spec, key, spec, observation_spec if observation_spec is not None else state_spec)
         input_spec["full_state_spec"] = state_spec
         return input_spec
 

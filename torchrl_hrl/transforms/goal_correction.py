@@ -433,11 +433,18 @@ class OffPolicyGoalCorrection(Transform):
         tensordict.set(self.log_prob_gain_key, gain)
         return tensordict
 
+    _NOT_AN_ENV_TRANSFORM = (
+        "OffPolicyGoalCorrection is a replay-buffer transform (it needs whole high-level "
+        "segments); pass it as ReplayBuffer(transform=...) instead of appending it to an env"
+    )
+
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        raise RuntimeError(
-            "OffPolicyGoalCorrection is a replay-buffer transform (it needs whole high-level "
-            "segments); pass it as ReplayBuffer(transform=...) instead of appending it to an env"
-        )
+        raise RuntimeError(self._NOT_AN_ENV_TRANSFORM)
+
+    def transform_output_spec(self, output_spec):
+        # An env builds its specs before it steps: refuse here, with the same message, rather than
+        # let TorchRL report the correction's keys as unaccounted for.
+        raise RuntimeError(self._NOT_AN_ENV_TRANSFORM)
 
     def __repr__(self) -> str:
         return (
