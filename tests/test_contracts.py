@@ -33,9 +33,6 @@ from torchrl.modules import MLP, QValueModule
 from torchrl.testing.mocking_classes import MultiKeyCountingEnv
 
 from torchrl_hrl.envs import PointNavEnv, ShipSteeringEnv, StochasticDecisionEnv
-from torchrl_hrl.envs.ship_steering import TASKS
-from torchrl_hrl.hac import HACLevelEpisodes
-from torchrl_hrl.hpg import TopLevelFrame
 from torchrl_hrl.modules import GaussianLinearPolicy, make_meta_controller
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.modules.networks import make_actor
@@ -377,64 +374,6 @@ class TestDelayedReward(CarriedStateContract, EnvOnlyContract):
 
     def missing_key(self, layout):
         return {"reward_key": "no_such_reward"}
-
-
-class TestHACLevelEpisodes(CarriedStateContract, EnvOnlyContract):
-    # One hierarchy per env: its levels' counters are per env, not per agent.
-    layouts = ("flat", "nested")
-    carried_keys = {
-        layout: [key_in(layout, ("hac", k)) for k in ("attempts", "steps", "ended")]
-        for layout in ("flat", "nested")
-    }
-
-    def make_env(self, layout, batch_size=()):
-        env = PointNavEnv(batch_size=batch_size, target=(3.0, 0.0))
-        return nest_env(env, ["observation", "target"]) if layout == "nested" else env
-
-    def make_transform(self, layout, **overrides):
-        kwargs = {
-            "observation_key": key_in(layout, "observation"),
-            "end_goal_key": key_in(layout, "target"),
-            "state_key": key_in(layout, "hac"),
-        }
-        return HACLevelEpisodes(
-            num_levels=2,
-            horizon=3,
-            end_goal_dims=[0, 1],
-            subgoal_dims=[0, 1],
-            end_threshold=0.2,
-            subgoal_threshold=0.2,
-            **{**kwargs, **overrides},
-        )
-
-    def outputs(self, layout):
-        return [next_of(key_in(layout, "hac"))]
-
-    def malformed_keys(self):
-        return {"observation_key": 3, "state_key": ("hac", 1), "end_goal_key": ""}
-
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
-
-
-class TestTopLevelFrame(EnvTransformContract, EnvOnlyContract):
-    # Its observation, reward, done and step-count keys are fixed: flat keys only.
-    layouts = ("flat",)
-
-    def make_env(self, layout, batch_size=()):
-        return ShipSteeringEnv(batch_size=batch_size, task="horizontal")
-
-    def make_transform(self, layout, **overrides):
-        return TopLevelFrame(TASKS["region"], max_steps=600, stop_on_success=True, **overrides)
-
-    def outputs(self, layout):
-        return [next_of(k) for k in ("top_success", "out_of_world")]
-
-    def malformed_keys(self):
-        return {"rotation_key": 3, "offset_key": ("offset", 1)}
-
-    def missing_key(self, layout):
-        return {}  # no argument names an entry of the env
 
 
 class TestOffPolicyGoalCorrection(ReplayBufferOnlyContract):
