@@ -32,11 +32,11 @@ from torchrl.envs import EnvBase, TensorDictPrimer
 from torchrl.modules import MLP, QValueModule
 from torchrl.testing.mocking_classes import MultiKeyCountingEnv
 
-from torchrl_hrl.envs import PointNavEnv, ShipSteeringEnv, StochasticDecisionEnv
-from torchrl_hrl.modules import GaussianLinearPolicy, make_meta_controller
+from torchrl_hrl.envs import PointNavEnv, StochasticDecisionEnv
+from torchrl_hrl.modules import make_meta_controller
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.modules.networks import make_actor
-from torchrl_hrl.objectives import GCSLLoss, HACLoss, HDQNLoss, ReinforceOptimalBaselineLoss
+from torchrl_hrl.objectives import GCSLLoss, HACLoss, HDQNLoss
 from torchrl_hrl.objectives.hac import make_hac_critic
 from torchrl_hrl.transforms import (
     DelayedReward,
@@ -46,8 +46,6 @@ from torchrl_hrl.transforms import (
     IntrinsicReward,
     OffPolicyGoalCorrection,
     OptionTracker,
-    TileCoder,
-    TileCoding,
 )
 
 torch.set_num_threads(1)
@@ -255,42 +253,6 @@ class TestOptionTracker(CarriedStateContract, EnvOnlyContract):
 
     def missing_key(self, layout):
         return {"observation_key": "no_such_observation"}
-
-
-class TestTileCoding(EnvTransformContract, ReplayBufferTransformContract):
-    parallel_layout = "nested"
-
-    def make_env(self, layout, batch_size=()):
-        if layout == "grouped":
-            return MultiKeyCountingEnv(batch_size=batch_size)
-        env = ShipSteeringEnv(batch_size=batch_size, task="gate")
-        # The ship reads its observation back as its state: copy it under "nested".
-        return nest_env(env, ["observation"], copy=True) if layout == "nested" else env
-
-    def coder(self, layout) -> TileCoder:
-        if layout == "grouped":
-            return TileCoder([0.0, 0.0], [8.0, 8.0], [4, 4], num_tilings=2)
-        ship = ShipSteeringEnv(task="gate")
-        return TileCoder(ship.state_low, ship.state_high, [4, 4, 4, 2], num_tilings=2)
-
-    def make_transform(self, layout, **overrides):
-        # Dense features on flat keys, tile indices on the others: both outputs are covered.
-        kwargs = {
-            "in_key": key_in(layout, "observation"),
-            "out_key": key_in(layout, "features"),
-            "as_index": layout != "flat",
-        }
-        return TileCoding(self.coder(layout), **{**kwargs, **overrides})
-
-    def outputs(self, layout):
-        key = key_in(layout, "features")
-        return [key, next_of(key)]
-
-    def malformed_keys(self):
-        return {"in_key": 3, "out_key": ("features", 1)}
-
-    def missing_key(self, layout):
-        return {"in_key": "no_such_observation"}
 
 
 class TestDiscriminatorReward(EnvTransformContract, ReplayBufferTransformContract):
@@ -646,28 +608,3 @@ class TestHDQNLoss(LossContract):
         return TensorDict(
             controller=relayout(step, layout), meta_controller=relayout(option, layout)
         )
-
-
-class TestReinforceOptimalBaselineLoss(LossContract):
-    # One linear policy over the tiles of a single agent's episodes: no per-agent layout.
-    layouts = ("flat", "nested")
-
-    def make_loss(self, layout):
-        loss = ReinforceOptimalBaselineLoss(GaussianLinearPolicy(5, init_std=1.0))
-        keys = ("features", "action", "mask", "episode_return", "loc")
-        loss.set_keys(**{k: loss_key(layout, k) for k in keys})
-        return loss
-
-    def make_batch(self, layout):
-        episodes = TensorDict(
-            features=torch.tensor([[[0], [1], [2]], [[0], [3], [4]], [[1], [2], [4]]]),
-            action=torch.tensor(
-                [[[1.0], [0.0], [0.5]], [[-1.0], [0.5], [0.0]], [[0.2], [-0.3], [0.1]]]
-            ),
-            mask=torch.tensor([[True, True, False], [True, True, True], [True, False, False]]),
-            episode_return=torch.tensor([-1.0, -3.0, -2.0]).reshape(3, 1).expand(3, 3),
-            batch_size=[3, 3],
-        )
-        if layout == "flat":
-            return episodes
-        return TensorDict(nested=episodes, batch_size=[3, 3])
