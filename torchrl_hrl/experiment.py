@@ -204,6 +204,10 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, truncated or not one of ours; the message names the file."""
 
 
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+    """No checkpoint file at all (also a FileNotFoundError, for callers that catch that)."""
+
+
 def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:
     """``torch.save`` to a temporary file, then rename: a crash never leaves half a checkpoint."""
     tmp = Path(str(path) + ".tmp")
@@ -219,7 +223,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     """
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}: nothing to resume")
+        raise MissingCheckpointError(f"no checkpoint at {path}: nothing to resume")
     if path.stat().st_size == 0:
         raise CheckpointError(f"checkpoint {path} is empty (0 bytes): it cannot be resumed")
     try:
