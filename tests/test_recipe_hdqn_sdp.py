@@ -77,7 +77,6 @@ def test_bad_input_is_refused_in_one_line(tmp_path):
 
 
 def test_tensorboard_events_go_to_each_run_folder(tmp_path):
-    pytest.importorskip("tensorboard")
     out = tmp_path / "tb"
     recipe.main(tiny(out, agents="hdqn", logger="tensorboard", total_frames=400))
     run = out / "hdqn" / "seed0"

@@ -164,3 +164,16 @@ def test_buffer_checkpoint_holds_only_the_stored_rows(tmp_path):
     # Writing goes on at the same cursor.
     more = agent.buffer.storage[:3].clone()
     assert agent.buffer.extend(more).tolist() == other.buffer.extend(more).tolist() == [20, 21, 22]
+
+
+def test_buffer_checkpoint_keeps_trajectory_items_whole():
+    """A buffer of [T]-long trajectories comes back with [B, T] samples."""
+    import tensordict
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
+    rb.extend(tensordict.TensorDict(x=torch.arange(30.0).reshape(6, 5), batch_size=[6, 5]))
+    other = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
+    load_replay_buffer_state(other, replay_buffer_state(rb))
+    assert len(other) == 6
+    assert other.sample()["x"].shape == rb.sample()["x"].shape == (4, 5)
+    assert torch.equal(other.storage[:6]["x"], rb.storage[:6]["x"])

@@ -258,10 +258,12 @@ def replay_buffer_state(buffer) -> dict[str, Any]:
     state = buffer.state_dict()
     n = len(buffer)
     # Plain nested dicts of tensors: torch.load(weights_only=True) reads them back.
-    stored = buffer.storage.get(torch.arange(n)).to_dict() if n else None
+    stored = buffer.storage.get(torch.arange(n)) if n else None
     state["_storage"] = {"initialized": state["_storage"].get("initialized", n > 0),
                          "_len": state["_storage"].get("_len", n)}
-    return {"buffer": state, "stored": stored, "rows": n}
+    # Items may have dims of their own (a [T] trajectory per row): keep the whole batch shape.
+    return {"buffer": state, "stored": None if stored is None else stored.to_dict(), "rows": n,
+            "batch_size": [n] if stored is None else list(stored.batch_size)}
 
 
 def load_replay_buffer_state(buffer, state: Mapping[str, Any]) -> None:
@@ -269,7 +271,8 @@ def load_replay_buffer_state(buffer, state: Mapping[str, Any]) -> None:
     full = dict(state["buffer"])
     n = state["rows"]
     if n:
-        buffer.storage.set(torch.arange(n), TensorDict(state["stored"], batch_size=[n]))
+        batch_size = state.get("batch_size", [n])
+        buffer.storage.set(torch.arange(n), TensorDict(state["stored"], batch_size=batch_size))
         full["_storage"] = {**buffer.storage.state_dict(), "_len": full["_storage"]["_len"]}
         buffer.load_state_dict(full)
     else:
