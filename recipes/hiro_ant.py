@@ -220,19 +220,6 @@ def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
     )
 
 
-def make_step(cfg: Config, agent: HIRO) -> Callable[[object, LoopState], dict[str, float]]:
-    """The loop's step: store the batch, then (after the warm-up) update both levels."""
-
-    def step(batch, st: LoopState) -> dict[str, float]:
-        added = agent.extend(batch)
-        if st.frames < cfg.warmup_frames:
-            return {}
-        return agent.update(low_updates=round(batch.numel() * cfg.low_updates_per_frame),
-                            high_updates=round(added * cfg.high_updates_per_segment))
-
-    return step
-
-
 def main(cfg: Config) -> dict:
     run = Run.start("hiro_ant", cfg, exp_name=f"hiro_{cfg.env}")
     info = task(cfg)
@@ -248,7 +235,10 @@ def main(cfg: Config) -> dict:
         metrics, last_episode["td"] = evaluate(agent, cfg, info)
         return metrics
 
-    state = train(collector, agent, make_step(cfg, agent), run=run, state=state,
+    step = agent.training_step(warmup_frames=cfg.warmup_frames,
+                               low_updates_per_frame=cfg.low_updates_per_frame,
+                               high_updates_per_segment=cfg.high_updates_per_segment)
+    state = train(collector, agent, step, run=run, state=state,
                   total_frames=cfg.total_frames, eval_every=cfg.eval_every,
                   checkpoint_every=cfg.checkpoint_every, evaluate=evaluate_now, policy=agent.policy,
                   desc=f"hiro {cfg.env}")

@@ -170,12 +170,9 @@ def main(cfg: Config) -> dict:
     collector.set_seed(cfg.seed + state.frames)
     collector.reset()
 
-    def step(batch, st: LoopState) -> dict[str, float]:
-        added = agent.extend(batch)
-        if st.frames < cfg.warmup_frames:
-            return {}
-        return agent.update(low_updates=round(batch.numel() * cfg.low_updates_per_frame),
-                            high_updates=round(added * cfg.high_updates_per_segment))
+    step = agent.training_step(warmup_frames=cfg.warmup_frames,
+                               low_updates_per_frame=cfg.low_updates_per_frame,
+                               high_updates_per_segment=cfg.high_updates_per_segment)
 
     last_episode = {}
 

@@ -261,6 +261,21 @@ class HIRO:
             flag = flag.reshape(*flag.shape[:-1], *([1] * agent_dims), flag.shape[-1])
             group.set(name, flag.expand(*group.batch_size, flag.shape[-1]))
 
+    def training_step(self, *, warmup_frames: int, low_updates_per_frame: float,
+                      high_updates_per_segment: float):
+        """The step of :func:`torchrl_hrl.training.train`: store a batch, then, once
+        ``warmup_frames`` have been collected, update the low level ``low_updates_per_frame``
+        times per frame and the high level ``high_updates_per_segment`` times per new segment."""
+
+        def step(batch: TensorDictBase, state) -> dict[str, float]:
+            added = self.extend(batch)
+            if state.frames < warmup_frames:
+                return {}
+            return self.update(low_updates=round(batch.numel() * low_updates_per_frame),
+                               high_updates=round(added * high_updates_per_segment))
+
+        return step
+
     def update(self, low_updates: int, high_updates: int) -> dict[str, float]:
         """Run the given numbers of updates per level; returns averaged metrics."""
         metrics: dict[str, list[float]] = {}
