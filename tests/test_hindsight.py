@@ -20,10 +20,13 @@ def episode(T, d=2, seed=0, tested_p=0.5, spread=1.0):
     s_next = s + 0.3 * torch.randn(T, d, generator=g)
     # Some actions near where the agent got (reached), some far (missed).
     near = torch.rand(T, 1, generator=g) < 0.5
-    action = torch.where(near, s_next + 0.01 * torch.randn(T, d, generator=g), torch.randn(T, d, generator=g) * 3)
+    action = torch.where(near, s_next + 0.01 * torch.randn(T, d, generator=g),
+                         torch.randn(T, d, generator=g) * 3)
     goal = torch.randn(1, d, generator=g).expand(T, d) * spread
-    return TensorDict(observation=s, goal=goal, action=action, tested=torch.rand(T, 1, generator=g) < tested_p,
-                      next=TensorDict(observation=s_next, achieved_goal=s_next.clone(), achieved_action=s_next.clone(),
+    return TensorDict(observation=s, goal=goal, action=action,
+                      tested=torch.rand(T, 1, generator=g) < tested_p,
+                      next=TensorDict(observation=s_next, achieved_goal=s_next.clone(),
+                                      achieved_action=s_next.clone(),
                                       batch_size=[T]), batch_size=[T])
 
 
@@ -35,7 +38,8 @@ thresholds = st.floats(min_value=0.0, max_value=1.5)
 @given(T=sizes, seed=seeds, thr=thresholds)
 def test_hindsight_goal_reward_zero_exactly_when_goal_met(T, seed, thr):
     builder = HindsightTransitions(5, thr, action_threshold=0.1, num_goals=4)
-    rows = builder.hindsight_goal(episode(T, seed=seed), generator=torch.Generator().manual_seed(seed))
+    rows = builder.hindsight_goal(episode(T, seed=seed),
+                                  generator=torch.Generator().manual_seed(seed))
     met = goal_reached(rows["next", "observation"], rows["goal"], thr)
     assert torch.equal(rows["next", "reward"] == 0, met)
     assert torch.equal(rows["next", "reward"] == -1, ~met)
@@ -69,9 +73,11 @@ def test_hindsight_action_replaces_missed_subgoals_with_the_achieved_state(T, se
 def test_subgoal_test_rows_are_tested_missed_subgoals_with_minus_H_and_no_bootstrap(T, seed, H):
     ep = episode(T, seed=seed)
     rows = HindsightTransitions(H, 0.1, action_threshold=0.05).subgoal_test(ep)
-    missed = ep["tested"].squeeze(-1) & ~goal_reached(ep["next", "achieved_action"], ep["action"], 0.05).squeeze(-1)
+    missed = ep["tested"].squeeze(-1) & ~goal_reached(ep["next", "achieved_action"], ep["action"],
+                                                      0.05).squeeze(-1)
     assert rows.batch_size[0] == int(missed.sum())
-    assert torch.equal(rows["action"], ep["action"][missed])  # the original subgoal, not the hindsight one
+    assert torch.equal(rows["action"],
+                       ep["action"][missed])  # the original subgoal, not the hindsight one
     assert (rows["next", "reward"] == -H).all()
     assert rows["next", "terminated"].all() and rows["next", "done"].all()
 
@@ -106,7 +112,8 @@ def test_same_generator_same_rows():
 
 
 def test_custom_keys():
-    ep = episode(4).rename_key_("observation", "obs").rename_key_(("next", "observation"), ("next", "obs"))
+    ep = episode(4).rename_key_("observation", "obs").rename_key_(("next", "observation"),
+                                                                  ("next", "obs"))
     rows = HindsightTransitions(5, 0.3, action_threshold=0.1, observation_key="obs")(ep)
     assert "obs" in rows.keys() and ("next", "obs") in rows.keys(True)
 
@@ -126,4 +133,50 @@ def test_bad_arguments_fail_early():
     with pytest.raises(KeyError, match="tested"):
         b(episode(3).exclude("tested"))
     with pytest.raises(ValueError, match="one batch dim"):
-        b(episode(4).reshape(2, 2))
+        b(episode(8).reshape(2, 2, 2))
+    padded = torch.stack([episode(3), episode(3, seed=1)])
+    with pytest.raises(ValueError, match="prefix"):
+        b(padded.set("mask", torch.tensor([[True, False, True], [True, True, True]])))
+
+
+def padded_episodes(lengths, T, seed=0):
+    """Episodes of the given lengths, padded to ``T`` attempts with garbage and masked."""
+    eps = [episode(T, seed=seed + n) for n in range(len(lengths))]
+    mask = torch.arange(T) < torch.tensor(lengths).unsqueeze(-1)
+    return torch.stack(eps).set("mask", mask), [e[:n] for e, n in zip(eps, lengths, strict=True)]
+
+
+@given(lengths=st.lists(st.integers(min_value=0, max_value=6), min_size=1, max_size=5), seed=seeds)
+def test_batched_episodes_give_the_rows_of_each_episode(lengths, seed):
+    """Padded episodes in one batch give, row for row, the transitions of each episode alone."""
+    batch, alone = padded_episodes(lengths, 6, seed)
+    b = HindsightTransitions(5, 0.3, action_threshold=0.2)
+    for method in (b.hindsight_action, b.subgoal_test):
+        expected = [method(e) for e in alone if e.batch_size[0] > 0]
+        got = method(batch)
+        if not expected:
+            assert got.batch_size[0] == 0
+            continue
+        assert (got == torch.cat(expected)).all()
+
+
+@given(lengths=st.lists(st.integers(min_value=0, max_value=6), min_size=1, max_size=5), seed=seeds,
+       K=st.integers(min_value=1, max_value=4))
+def test_batched_hindsight_goals_stay_inside_their_episode(lengths, seed, K):
+    batch, alone = padded_episodes(lengths, 6, seed)
+    rows = HindsightTransitions(5, 0.0, action_threshold=0.1, num_goals=K).hindsight_goal(
+        batch, generator=torch.Generator().manual_seed(seed))
+    held = sum(lengths)
+    assert K * sum(n > 0 for n in lengths) <= rows.batch_size[0] <= K * held
+    # Every relabelled goal is a state that the same episode achieved, at or after the row's
+    # attempt.
+    for e in alone:
+        if e.batch_size[0] == 0:
+            continue
+        mine = (rows["observation"].unsqueeze(1) == e["observation"]).all(-1)  # [M, n]
+        at = mine.int().argmax(-1)
+        in_e = mine.any(-1)
+        achieved = e["next", "achieved_goal"]
+        later = (rows["goal"][in_e].unsqueeze(1) == achieved).all(-1)  # [m, n]
+        t = torch.arange(e.batch_size[0])
+        assert (later & (t >= at[in_e].unsqueeze(-1))).any(-1).all()

@@ -1,22 +1,25 @@
-"""HAC's replay transitions built from one level's episode: hindsight action, hindsight goal, subgoal test.
+"""HAC's replay transitions from level episodes: hindsight action, hindsight goal, subgoal test.
 
 Levy, Konidaris, Platt, Saenko (2019), "Learning Multi-Level Hierarchies with Hindsight",
 https://arxiv.org/abs/1712.00948.
 
-A level's *episode* is the sequence of at most ``H`` attempts the level makes towards one goal ``g``:
-at ``s_t`` it picks ``a_t`` (a primitive action at level 0, a subgoal state for the level below
-otherwise), the levels below run, and ``s'_t`` is where the agent ends up. From that episode HAC stores
+A level's *episode* is the sequence of at most ``H`` attempts the level makes towards one goal
+``g``: at ``s_t`` it picks ``a_t`` (a primitive action at level 0, a subgoal state for the level
+below otherwise), the levels below run, and ``s'_t`` is where the agent ends up. From that
+episode HAC stores
 
-* **hindsight action transitions** ``[s_t, ã_t, r_t, s'_t, g]``: above level 0, a subgoal ``a_t`` that the
-  level below missed is replaced by the subgoal it did reach, ``ã_t = proj(s'_t)``, so the level learns as if
-  the level below were already optimal; ``r_t = 0`` and no bootstrap when ``s'_t`` reaches ``g``, else -1;
-* **subgoal-test transitions** ``[s_t, a_t, -H, s'_t, g]`` with no bootstrap, for a tested subgoal that was
-  missed (the original action, not the hindsight one);
-* **hindsight goal transitions**: copies of the hindsight action transitions with ``g`` replaced by a
-  state achieved later in the episode (HER), the reward recomputed.
+* **hindsight action transitions** ``[s_t, ã_t, r_t, s'_t, g]``: above level 0, a subgoal ``a_t``
+  that the level below missed is replaced by the subgoal it did reach, ``ã_t = proj(s'_t)``, so the
+  level learns as if the level below were already optimal; ``r_t = 0`` and no bootstrap when
+  ``s'_t`` reaches ``g``, else -1;
+* **subgoal-test transitions** ``[s_t, a_t, -H, s'_t, g]`` with no bootstrap, for a tested subgoal
+  that was missed (the original action, not the hindsight one);
+* **hindsight goal transitions**: copies of the hindsight action transitions with ``g`` replaced by
+  a state achieved later in the episode (HER), the reward recomputed.
 
-All three are built with batched tensor ops over the episode's ``T`` attempts; the hindsight goal
-transitions over ``[K, T]`` at once.
+All three are built with batched tensor ops, over many episodes at once: episodes of batch
+``[N, T]`` (padded to ``T`` attempts, a mask marking the attempts each one holds), the hindsight
+goal transitions over ``[N, K, T]``.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ from torchrl_hrl._checks import check_key, check_positive_int
 __all__ = ["HindsightTransitions", "goal_reached"]
 
 
-def goal_reached(achieved: torch.Tensor, goal: torch.Tensor, threshold: torch.Tensor | float) -> torch.Tensor:
-    """HAC's success test: ``|achieved - goal| <= threshold`` in every dimension, as ``[..., 1]`` bool.
+def goal_reached(achieved: torch.Tensor, goal: torch.Tensor,
+                 threshold: torch.Tensor | float) -> torch.Tensor:
+    """HAC's success test, ``|achieved - goal| <= threshold`` in every dimension, ``[..., 1]`` bool.
 
     Examples:
         >>> import torch
-        >>> goal_reached(torch.tensor([[0.0, 0.0], [0.5, 0.0]]), torch.zeros(2, 2), torch.tensor([0.1, 0.1]))
+        >>> achieved = torch.tensor([[0.0, 0.0], [0.5, 0.0]])
+        >>> goal_reached(achieved, torch.zeros(2, 2), torch.tensor([0.1, 0.1]))
         tensor([[ True],
                 [False]])
     """
@@ -49,39 +54,47 @@ def _check_threshold(value, name: str) -> torch.Tensor | None:
         return None
     t = torch.as_tensor(value, dtype=torch.float32)
     if t.ndim > 1 or t.numel() == 0 or not torch.isfinite(t).all() or (t < 0).any():
-        raise ValueError(f"{name} must be a non-negative number or a 1-D sequence of them, got {value!r}")
+        raise ValueError(f"{name} must be a non-negative number or a 1-D sequence of them, got "
+                         f"{value!r}")
     return t
 
 
 class HindsightTransitions:
-    """Builds HAC's replay transitions for one level from that level's episode.
+    """Builds HAC's replay transitions for one level from that level's episodes.
 
-    The episode is a TensorDict of batch ``[T]`` (``T <= H`` attempts) with:
+    An episode is a TensorDict of batch ``[T]`` (``T <= H`` attempts), or many of them as a batch
+    ``[N, T]``, with:
 
-    * ``observation_key`` ``s_t``, ``goal_key`` ``g`` (the level's goal), ``action_key`` ``a_t`` (as proposed);
+    * ``observation_key`` ``s_t``, ``goal_key`` ``g`` (the level's goal), ``action_key`` ``a_t`` (as
+      proposed);
     * ``("next", observation_key)`` ``s'_t``;
     * ``achieved_goal_key`` ``s'_t`` projected onto the level's goal space;
-    * above level 0: ``achieved_action_key`` ``s'_t`` projected onto the subgoal space (the level's action
-      space) and ``tested_key``, True where ``a_t`` was a tested subgoal.
+    * above level 0: ``achieved_action_key`` ``s'_t`` projected onto the subgoal space (the level's
+      action space) and ``tested_key``, True where ``a_t`` was a tested subgoal;
+    * optionally ``mask_key``: True on the attempts an episode holds, a prefix of each row (episodes
+      of different lengths padded to ``T``); without it every attempt counts.
 
-    Each output row has the input keys of a TorchRL off-policy loss: ``observation``, ``goal``,
-    ``action``, ``("next", observation)``, ``("next", goal)``, ``("next", reward)``, ``("next", done)`` and
-    ``("next", terminated)``; ``terminated`` marks the rows whose target must not bootstrap (goal reached,
-    subgoal-test penalty). ``done`` equals ``terminated``.
+    Each output row (batch ``[M]``, the attempts of all episodes flattened) has the input keys of a
+    TorchRL off-policy loss: ``observation``, ``goal``, ``action``, ``("next", observation)``,
+    ``("next", goal)``, ``("next", reward)``, ``("next", done)`` and ``("next", terminated)``;
+    ``terminated`` marks the rows whose target must not bootstrap (goal reached, subgoal-test
+    penalty). ``done`` equals ``terminated``.
 
     Args:
         horizon (int): ``H``, the level's attempts per goal; the subgoal-test penalty is ``-H``.
-        goal_threshold (float or sequence of float): per-dimension tolerance of the level's goal test.
+        goal_threshold (float or sequence of float): per-dimension tolerance of the level's goal
+            test.
 
     Keyword Args:
-        action_threshold (float or sequence of float, optional): per-dimension tolerance of the subgoal
-            test for levels above 0 (their actions are subgoals). ``None`` (level 0): actions are primitive,
-            there is no hindsight action and no subgoal testing.
-        num_goals (int): hindsight goals per episode (HER): ``num_goals - 1`` achieved states at random
-            attempts plus the last one; each relabels the transitions up to its attempt. Default 3.
+        action_threshold (float or sequence of float, optional): per-dimension tolerance of the
+            subgoal test for levels above 0 (their actions are subgoals). ``None`` (level 0):
+            actions are primitive, there is no hindsight action and no subgoal testing.
+        num_goals (int): hindsight goals per episode (HER): ``num_goals - 1`` achieved states at
+            random attempts plus the last one; each relabels the transitions up to its attempt.
+            Default 3.
         observation_key, goal_key, action_key, achieved_goal_key, achieved_action_key, tested_key,
-        reward_key, done_key, terminated_key (NestedKey): the keys above (``reward``, ``done`` and
-            ``terminated`` are written under ``"next"``).
+        mask_key, reward_key, done_key, terminated_key (NestedKey): the keys above (``reward``,
+            ``done`` and ``terminated`` are written under ``"next"``).
 
     Examples:
         >>> import torch
@@ -89,17 +102,28 @@ class HindsightTransitions:
         >>> builder = HindsightTransitions(4, 0.1, action_threshold=0.1, num_goals=2)
         >>> s = torch.tensor([[0.0], [1.0], [2.0]])            # three attempts of a level above 0
         >>> episode = TensorDict(observation=s, goal=torch.full((3, 1), 2.0),
-        ...     action=torch.tensor([[1.0], [3.0], [2.0]]), tested=torch.tensor([[False], [True], [False]]),
-        ...     next=TensorDict(observation=s + 1, achieved_goal=s + 1, achieved_action=s + 1, batch_size=[3]),
+        ...     action=torch.tensor([[1.0], [3.0], [2.0]]),
+        ...     tested=torch.tensor([[False], [True], [False]]),
+        ...     next=TensorDict(observation=s + 1, achieved_goal=s + 1, achieved_action=s + 1,
+        ...                     batch_size=[3]),
         ...     batch_size=[3])
         >>> hat = builder.hindsight_action(episode)
-        >>> hat["action"].squeeze(-1), hat["next", "reward"].squeeze(-1)   # the missed 3.0 becomes 2.0
+        >>> hat["action"].squeeze(-1), hat["next", "reward"].squeeze(-1)  # missed 3.0 -> 2.0
         (tensor([1., 2., 3.]), tensor([-1.,  0., -1.]))
         >>> test = builder.subgoal_test(episode)
-        >>> test["action"].squeeze(-1), test["next", "reward"].squeeze(-1), test["next", "terminated"].squeeze(-1)
-        (tensor([3.]), tensor([-4.]), tensor([True]))
+        >>> test["action"].squeeze(-1), test["next", "reward"].squeeze(-1)
+        (tensor([3.]), tensor([-4.]))
+        >>> test["next", "terminated"].squeeze(-1)
+        tensor([True])
         >>> builder(episode, generator=torch.Generator().manual_seed(0)).batch_size
-        torch.Size([10])
+        torch.Size([9])
+
+        Two episodes at once, the second one two attempts long:
+
+        >>> mask = torch.tensor([[True, True, True], [True, True, False]])
+        >>> both = torch.stack([episode, episode]).set("mask", mask)
+        >>> builder.hindsight_action(both)["next", "reward"].squeeze(-1)
+        tensor([-1.,  0., -1., -1.,  0.])
     """
 
     def __init__(
@@ -115,6 +139,7 @@ class HindsightTransitions:
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
         achieved_action_key: NestedKey = ("next", "achieved_action"),
         tested_key: NestedKey = "tested",
+        mask_key: NestedKey = "mask",
         reward_key: NestedKey = "reward",
         done_key: NestedKey = "done",
         terminated_key: NestedKey = "terminated",
@@ -131,6 +156,7 @@ class HindsightTransitions:
         self.achieved_goal_key = check_key(achieved_goal_key, "achieved_goal_key")
         self.achieved_action_key = check_key(achieved_action_key, "achieved_action_key")
         self.tested_key = check_key(tested_key, "tested_key")
+        self.mask_key = check_key(mask_key, "mask_key")
         self.reward_key = unravel_key(("next", check_key(reward_key, "reward_key")))
         self.done_key = unravel_key(("next", check_key(done_key, "done_key")))
         self.terminated_key = unravel_key(("next", check_key(terminated_key, "terminated_key")))
@@ -142,93 +168,118 @@ class HindsightTransitions:
         """True when the level's actions are subgoals (an ``action_threshold`` was given)."""
         return self.action_threshold is not None
 
-    def _check(self, episode: TensorDictBase) -> None:
-        if episode.batch_dims != 1:
-            raise ValueError(f"episode must have one batch dim (attempts), got batch_size {episode.batch_size}")
+    def _episodes(self, episode: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+        """The episodes as a batch ``[N, T]`` and their ``[N, T]`` mask of held attempts."""
+        if episode.batch_dims not in (1, 2):
+            raise ValueError("episode must have one batch dim (attempts) or two (episodes, "
+                             "attempts), "
+                             f"got batch_size {episode.batch_size}")
         needed = [self.observation_key, self.goal_key, self.action_key, self.next_observation_key,
                   self.achieved_goal_key]
         if self.subgoal_level:
             needed += [self.achieved_action_key, self.tested_key]
-        missing = [k for k in needed if k not in episode.keys(True)]
+        present = set(episode.keys(True))
+        missing = [k for k in needed if k not in present]
         if missing:
             raise KeyError(f"episode lacks the keys {missing}")
+        if episode.batch_dims == 1:
+            episode = episode.unsqueeze(0)
+        mask = episode.get(self.mask_key, None)
+        if mask is None:
+            return episode, torch.ones(episode.batch_size, dtype=torch.bool, device=episode.device)
+        mask = mask.reshape(episode.batch_size).bool()
+        lengths = mask.sum(-1, keepdim=True)
+        if not torch.equal(mask, torch.arange(mask.shape[-1], device=mask.device) < lengths):
+            raise ValueError(f"{self.mask_key!r} must mark a prefix of each episode's attempts")
+        return episode, mask
+
+    def _reached_subgoal(self, episodes: TensorDictBase) -> torch.Tensor:
+        if not self.subgoal_level:
+            return torch.ones(*episodes.batch_size, 1, dtype=torch.bool, device=episodes.device)
+        return goal_reached(episodes.get(self.achieved_action_key), episodes.get(self.action_key),
+                            self.action_threshold.to(episodes.device))
 
     def subgoal_reached(self, episode: TensorDictBase) -> torch.Tensor:
-        """``[T, 1]`` bool: the level below reached the subgoal ``a_t`` (all True at level 0)."""
-        if not self.subgoal_level:
-            return torch.ones(*episode.batch_size, 1, dtype=torch.bool, device=episode.device)
-        return goal_reached(episode.get(self.achieved_action_key), episode.get(self.action_key),
-                            self.action_threshold.to(episode.device))
+        """``[*batch, 1]`` bool: the level below reached the subgoal ``a_t`` (True at level 0)."""
+        return self._reached_subgoal(episode)
 
-    def _rows(self, episode, action, goal, reward, terminated) -> TensorDict:
-        n = reward.shape[0]
-        out = TensorDict(batch_size=[n], device=episode.device)
-        out.set(self.observation_key, episode.get(self.observation_key))
+    def _rows(self, episodes, action, goal, reward, terminated) -> TensorDict:
+        out = TensorDict(batch_size=reward.shape[:-1], device=episodes.device)
+        out.set(self.observation_key, episodes.get(self.observation_key))
         out.set(self.goal_key, goal)
         out.set(self.action_key, action)
-        out.set(self.next_observation_key, episode.get(self.next_observation_key))
+        out.set(self.next_observation_key, episodes.get(self.next_observation_key))
         out.set(self.next_goal_key, goal)
         out.set(self.reward_key, reward)
         out.set(self.done_key, terminated.clone())
         out.set(self.terminated_key, terminated)
         return out
 
-    def hindsight_actions(self, episode: TensorDictBase) -> torch.Tensor:
-        """``[T, A]``: ``a_t`` where the level below reached it, else the subgoal it reached."""
-        action = episode.get(self.action_key)
+    def _hindsight_actions(self, episodes: TensorDictBase) -> torch.Tensor:
+        action = episodes.get(self.action_key)
         if not self.subgoal_level:
             return action
-        return torch.where(self.subgoal_reached(episode), action, episode.get(self.achieved_action_key))
+        return torch.where(self._reached_subgoal(episodes), action,
+                           episodes.get(self.achieved_action_key))
+
+    def hindsight_actions(self, episode: TensorDictBase) -> torch.Tensor:
+        """``[*batch, A]``: ``a_t`` where the level below reached it, else the state it reached."""
+        return self._hindsight_actions(episode)
 
     def hindsight_action(self, episode: TensorDictBase) -> TensorDict:
-        """The ``T`` hindsight action transitions, against the level's own goal."""
-        self._check(episode)
-        goal = episode.get(self.goal_key)
-        reached = goal_reached(episode.get(self.achieved_goal_key), goal, self.goal_threshold.to(episode.device))
+        """The hindsight action transitions (one per held attempt), against the level's own goal."""
+        episodes, mask = self._episodes(episode)
+        goal = episodes.get(self.goal_key)
+        reached = goal_reached(episodes.get(self.achieved_goal_key), goal,
+                               self.goal_threshold.to(episodes.device))
         reward = torch.where(reached, 0.0, -1.0).to(torch.float32)
-        return self._rows(episode, self.hindsight_actions(episode), goal, reward, reached)
+        return self._rows(episodes, self._hindsight_actions(episodes), goal, reward, reached)[mask]
 
     def subgoal_test(self, episode: TensorDictBase) -> TensorDict:
-        """One penalty transition ``(-H, no bootstrap, original action)`` per tested, missed subgoal."""
-        self._check(episode)
-        if not self.subgoal_level:
-            return self._rows(episode[:0], episode.get(self.action_key)[:0], episode.get(self.goal_key)[:0],
-                              torch.zeros(0, 1), torch.zeros(0, 1, dtype=torch.bool))
-        missed = episode.get(self.tested_key).reshape(-1) & ~self.subgoal_reached(episode).reshape(-1)
-        sub = episode[missed]
+        """A penalty row (``-H``, no bootstrap, the original action) per tested missed subgoal."""
+        episodes, mask = self._episodes(episode)
+        if self.subgoal_level:
+            missed = mask & episodes.get(self.tested_key).reshape(mask.shape)
+            missed = missed & ~self._reached_subgoal(episodes).reshape(mask.shape)
+        else:
+            missed = torch.zeros_like(mask)
+        sub = episodes[missed]
         n = sub.batch_size[0]
-        reward = torch.full((n, 1), -float(self.horizon), device=episode.device)
-        terminated = torch.ones(n, 1, dtype=torch.bool, device=episode.device)
+        reward = torch.full((n, 1), -float(self.horizon), device=episodes.device)
+        terminated = torch.ones(n, 1, dtype=torch.bool, device=episodes.device)
         return self._rows(sub, sub.get(self.action_key), sub.get(self.goal_key), reward, terminated)
 
-    def hindsight_goal(self, episode: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
-        """HER over the episode: ``num_goals`` achieved states as goals (the last attempt's always one).
+    def hindsight_goal(self, episode: TensorDictBase,
+                       generator: torch.Generator | None = None) -> TensorDict:
+        """HER over each episode: ``num_goals`` achieved states as goals (the last one among them).
 
-        Goal ``k`` is the achieved goal at attempt ``j_k``; it relabels attempts ``t <= j_k``, with reward 0
-        and no bootstrap exactly where ``s'_t`` reaches it (so always at ``t = j_k``).
+        Goal ``k`` is the achieved goal at attempt ``j_k``; it relabels attempts ``t <= j_k``, with
+        reward 0 and no bootstrap exactly where ``s'_t`` reaches it (so always at ``t = j_k``).
         """
-        self._check(episode)
-        T = episode.batch_size[0]
-        device = episode.device
-        if T == 0:
-            return self.hindsight_action(episode)
-        extra = torch.randint(T, (self.num_goals - 1,), generator=generator, device=generator.device
-                              if generator is not None else None).to(device)
-        index = torch.cat([extra, torch.tensor([T - 1], device=device)])  # [K]
-        achieved = episode.get(self.achieved_goal_key)  # [T, G]
-        goals = achieved[index]  # [K, G]
-        keep = torch.arange(T, device=device).unsqueeze(0) <= index.unsqueeze(1)  # [K, T]
-        reached = goal_reached(achieved.unsqueeze(0), goals.unsqueeze(1), self.goal_threshold.to(device))
-        K = index.shape[0]
-        rep = episode.unsqueeze(0).expand(K, T)
-        action = self.hindsight_actions(episode).unsqueeze(0).expand(K, T, -1)
-        goal = goals.unsqueeze(1).expand(K, T, -1)
+        episodes, mask = self._episodes(episode)
+        held = mask.any(-1)
+        episodes, mask = episodes[held], mask[held]
+        N, T = mask.shape
+        device = episodes.device
+        lengths = mask.sum(-1, keepdim=True)  # [N, 1], each >= 1
+        draw = torch.rand(N, self.num_goals - 1, generator=generator,
+                          device=generator.device if generator is not None else None).to(device)
+        extra = (draw * lengths).long().clamp_max(lengths - 1)
+        index = torch.cat([extra, lengths - 1], dim=-1)  # [N, K]
+        K = index.shape[-1]
+        achieved = episodes.get(self.achieved_goal_key)  # [N, T, G]
+        goals = achieved.gather(1, index.unsqueeze(-1).expand(N, K, achieved.shape[-1]))  # [N,K,G]
+        keep = torch.arange(T, device=device) <= index.unsqueeze(-1)  # [N, K, T]
+        reached = goal_reached(achieved.unsqueeze(1), goals.unsqueeze(2),
+                               self.goal_threshold.to(device))  # [N, K, T, 1]
+        rep = episodes.unsqueeze(1).expand(N, K, T)
+        action = self._hindsight_actions(episodes).unsqueeze(1).expand(N, K, T, -1)
+        goal = goals.unsqueeze(2).expand(N, K, T, -1)
         reward = torch.where(reached, 0.0, -1.0).to(torch.float32)
-        rows = self._rows(rep.reshape(-1), action.reshape(K * T, -1), goal.reshape(K * T, -1),
-                          reward.reshape(K * T, 1), reached.reshape(K * T, 1))
-        return rows[keep.reshape(-1)]
+        return self._rows(rep, action, goal, reward, reached)[keep]
 
-    def __call__(self, episode: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
-        """All of the level's transitions: hindsight action, subgoal test, then hindsight goal rows."""
+    def __call__(self, episode: TensorDictBase,
+                 generator: torch.Generator | None = None) -> TensorDict:
+        """All of the level's transitions: hindsight action, subgoal test, hindsight goal rows."""
         return torch.cat([self.hindsight_action(episode), self.subgoal_test(episode),
                           self.hindsight_goal(episode, generator)])
