@@ -28,6 +28,7 @@ d_t^2`` and the step that terminates the episode early also pays ``-scale * d_T^
 
 Keys of :class:`ShipSteeringEnv` (TorchRL names):
     "observation"  (x, y, theta, theta_dot)                      [*B, 4]
+    "step_count"   steps taken in the episode (part of the state)    [*B, 1] int64
     "action"       the raw Gaussian sample ``a`` (squashed inside)  [*B, 1]
     ("next", "reward")   eq. 4.11's per-step share                  [*B, 1]
     ("next", "success")  crossed the gate / reached the region      [*B, 1] bool
@@ -42,7 +43,7 @@ from dataclasses import dataclass, replace
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 __all__ = ["ShipTask", "TASKS", "ShipSteeringEnv", "ship_step", "squash_turn_rate", "wrap_angle"]
@@ -146,18 +147,31 @@ class ShipTask:
         omega = (2 * u[:, 3] - 1) * MAX_TURN_RATE
         return torch.cat((xy, theta[:, None], omega[:, None]), -1)
 
-    def sq_distance(self, xy: torch.Tensor) -> torch.Tensor:
-        t = torch.tensor(self.target, dtype=xy.dtype, device=xy.device)
-        return (xy - t).square().sum(-1)
+    def sq_distance(self, xy: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+        """``[...]`` squared distances of positions ``[..., 2]`` to the target.
+
+        ``target``: ``[..., 2]`` per-position targets instead of the task's.
+        """
+        if target is not None:
+            return (xy - target).square().sum(-1)
+        tx, ty = self.target  # Python floats: no tensor is built per call (this runs at every step)
+        return (xy[..., 0] - tx).square() + (xy[..., 1] - ty).square()
 
     def out_of_bounds(self, xy: torch.Tensor) -> torch.Tensor:
         return ((xy < 0) | (xy > self.field_size)).any(-1)
 
-    def success(self, xy: torch.Tensor, next_xy: torch.Tensor) -> torch.Tensor:
-        """Did the move ``xy -> next_xy`` cross the gate (or end in the region)?"""
-        tx, ty = self.target
+    def success(self, xy: torch.Tensor, next_xy: torch.Tensor, *,
+                next_sq_distance: torch.Tensor | None = None,
+                target: torch.Tensor | None = None) -> torch.Tensor:
+        """Did the move ``xy -> next_xy`` cross the gate (or end in the region)?
+
+        ``next_sq_distance``: ``sq_distance(next_xy)`` when the caller has it already (region goal).
+        ``target``: ``[..., 2]`` per-move targets instead of the task's.
+        """
         if self.goal == "region":
-            return self.sq_distance(next_xy) <= self.radius**2
+            d2 = self.sq_distance(next_xy, target) if next_sq_distance is None else next_sq_distance
+            return d2 <= self.radius**2
+        tx, ty = self.target if target is None else target.unbind(-1)
         y0, y1 = xy[..., 1] - ty, next_xy[..., 1] - ty
         crossed = (y0 * y1 <= 0) & (y0 != y1)
         frac = y0 / torch.where(y0 != y1, y0 - y1, torch.ones_like(y0))
@@ -177,35 +191,61 @@ TASKS: dict[str, ShipTask] = {
 
 
 class ShipSteeringEnv(EnvBase):
-    """The ship steering problem as a batched TorchRL env, one ship per batch element.
+    """The ship steering problem as a stateless, batched TorchRL env, one ship per batch element.
+
+    The state travels in the tensordict (``"observation"`` and ``"step_count"``), as in TorchRL's
+    ``PendulumEnv``. Built with the default ``batch_size=()`` the env is not batch-locked: a
+    tensordict of any batch size steps that many ships, and ``rollout(...,
+    break_when_any_done=False, break_when_all_done=True)`` steps only the ships still sailing.
+    ``reset(td, set_state=True)`` (or ``rollout(..., tensordict=td, set_state=True)``) starts the
+    episodes from the states in ``td["observation"]`` instead of drawing them from the task (the
+    step count restarts at 0 unless ``td`` gives one).
 
     Args:
-        batch_size: number of parallel ships.
+        batch_size: a fixed number of ships; ``()`` (default) takes it from the tensordict.
 
     Keyword Args:
         task: a name in :data:`TASKS` (``"gate"``, ``"region"``, ``"diagonal"``, ``"horizontal"``)
             or a :class:`ShipTask`.
         max_steps: overrides the task's ``T_max`` when given.
         reward_scale: factor on the squared distances (for example ``1 / field_size**2``).
+        target_key: when given, every ship has its own ``[*B, 2]`` target under this key, part
+            of the state (given at reset, the task's target when absent): reward and success
+            measure against it. Ships with different subtargets on one field then share an env.
+            Default ``None``: the task's target for every ship.
+        generator: the ``torch.Generator`` that draws the starts (``set_seed`` seeds it);
+            default: the env's own.
         device: torch device.
 
     Examples:
         >>> import torch
+        >>> from tensordict import TensorDict
         >>> from torchrl.envs.utils import check_env_specs
         >>> env = ShipSteeringEnv(batch_size=[3], task="gate")
         >>> check_env_specs(env)
         >>> td = env.rollout(4)
         >>> td["next", "observation"].shape
         torch.Size([3, 4, 4])
-        >>> env = ShipSteeringEnv(batch_size=[1], task="horizontal", max_steps=5)
-        >>> td = env.reset()
-        >>> td["observation"][0, :2]
-        tensor([40., 75.])
+        >>> env = ShipSteeringEnv(task="horizontal", max_steps=5)
+        >>> env.reset(TensorDict(batch_size=[2]))["observation"][:, :2]
+        tensor([[40., 75.],
+                [40., 75.]])
+        >>> start = TensorDict(
+        ...     observation=torch.tensor([[50.0, 75.0, 1.5708, 0.0], [50.0, 75.0, 0.0, 0.0]]),
+        ...     batch_size=[2])
+        >>> straight = lambda td: td.set("action", torch.zeros(*td.shape, 1))
+        >>> td = env.rollout(5, straight, tensordict=start, set_state=True)  # heading east, north
+        >>> td["next", "observation"][:, -1, :2].round()
+        tensor([[53., 75.],
+                [50., 78.]])
     """
+
+    batch_locked = False
+    _supports_set_state = True
 
     def __init__(self, batch_size: Sequence[int] | torch.Size = (), *, task: str | ShipTask = "gate",
                  max_steps: int | None = None, reward_scale: float = 1.0,
-                 device: str | torch.device = "cpu"):
+                 target_key: str | None = None, generator: torch.Generator | None = None, device: str | torch.device = "cpu"):
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         if isinstance(task, str):
             if task not in TASKS:
@@ -221,55 +261,81 @@ class ShipSteeringEnv(EnvBase):
         self.reward_scale = float(reward_scale)
         bs = self.batch_size
         f = task.field_size
-        low = torch.tensor([0.0, 0.0, -math.pi, -MAX_TURN_RATE], device=self.device)
-        high = torch.tensor([f, f, math.pi, MAX_TURN_RATE], device=self.device)
+        #: the box the state lives in while the episode runs (tile coders use it)
+        self.state_low = torch.tensor([0.0, 0.0, -math.pi, -MAX_TURN_RATE], device=self.device)
+        self.state_high = torch.tensor([f, f, math.pi, MAX_TURN_RATE], device=self.device)
         # The observation is unbounded: the ship may end its last step just outside the field.
-        self.observation_spec = Composite(
+        state = Composite(
             observation=Unbounded(shape=(*bs, 4), device=self.device),
-            success=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device),
+            step_count=Bounded(0, task.max_steps, shape=(*bs, 1), dtype=torch.int64,
+                               device=self.device),
             shape=bs,
         )
-        #: the box the state lives in while the episode runs (tile coders use it)
-        self.state_low, self.state_high = low, high
+        if target_key is not None:
+            if not isinstance(target_key, str) or not target_key or target_key in state.keys():
+                raise ValueError(f"target_key must be a new str key, got {target_key!r}")
+            state[target_key] = Unbounded(shape=(*bs, 2), device=self.device)
+        self.target_key = target_key
+        self.observation_spec = state.clone().set(
+            "success", Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device))
+        self.state_spec = state
         self.action_spec = Unbounded(shape=(*bs, 1), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
         flag = Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device)
         self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
                                         shape=bs)
-        self._state = torch.zeros(*bs, 4, device=self.device)
-        self._steps = torch.zeros(bs, dtype=torch.long, device=self.device)
-        self._generator = torch.Generator(device=self.device)
-        self._generator.manual_seed(0)
+        if generator is None:
+            generator = torch.Generator(device=self.device).manual_seed(0)
+        elif not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        self.generator = generator
 
     def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(seed) if seed is not None else 0)
+        self.generator.manual_seed(int(seed) if seed is not None else 0)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        bs = self.batch_size
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = torch.ones(bs, dtype=torch.bool, device=self.device) if mask is None else mask.reshape(bs)
-        n = max(bs.numel(), 1)
-        start = self.task.sample_start(n, self._generator, self.device).reshape(*bs, 4)
-        self._state = torch.where(mask.unsqueeze(-1), start, self._state)
-        self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
+        bs = self.batch_size if tensordict is None else tensordict.batch_size
+        if kwargs.get("set_state") and "observation" in tensordict.keys():
+            state = tensordict.get("observation").to(self.device, torch.float32).clone()
+            steps = tensordict.get("step_count", None)
+            if steps is None:
+                steps = torch.zeros(*bs, 1, dtype=torch.int64, device=self.device)
+            else:
+                steps = steps.clone()
+        else:
+            state = self.task.sample_start(max(bs.numel(), 1), self.generator, self.device)
+            state = state.reshape(*bs, 4)
+            steps = torch.zeros(*bs, 1, dtype=torch.int64, device=self.device)
         false = torch.zeros(*bs, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(observation=self._state.clone(), success=false.clone(), done=false.clone(),
-                          terminated=false.clone(), truncated=false.clone(), batch_size=bs, device=self.device)
+        out = TensorDict(observation=state, step_count=steps, success=false, done=false.clone(),
+                         terminated=false.clone(), truncated=false.clone(), batch_size=bs,
+                         device=self.device)
+        if self.target_key is not None:
+            given = None if tensordict is None else tensordict.get(self.target_key, None)
+            if given is None:
+                given = torch.tensor(self.task.target, device=self.device).expand(*bs, 2)
+            out.set(self.target_key, given.to(self.device, torch.float32).clone())
+        return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").reshape(*self.batch_size)
-        state = self._state
-        nxt = ship_step(state, squash_turn_rate(action))
-        self._steps = self._steps + 1
-        success = self.task.success(state[..., :2], nxt[..., :2])
-        terminated = success | self.task.out_of_bounds(nxt[..., :2])
-        truncated = (self._steps >= self.task.max_steps) & ~terminated
-        d2 = self.task.sq_distance(nxt[..., :2])
-        missed = torch.where(terminated, self.task.max_steps - self._steps, torch.zeros_like(self._steps))
-        reward = -self.reward_scale * d2 * (1 + missed.clamp_min(0).to(d2.dtype))
-        self._state = nxt
-        return TensorDict(
-            observation=nxt.clone(), reward=reward.unsqueeze(-1), success=success.unsqueeze(-1),
-            done=(terminated | truncated).unsqueeze(-1), terminated=terminated.unsqueeze(-1),
-            truncated=truncated.unsqueeze(-1), batch_size=self.batch_size, device=self.device,
+        task = self.task
+        state = tensordict.get("observation")
+        steps = tensordict.get("step_count") + 1
+        nxt = ship_step(state, squash_turn_rate(tensordict.get("action").squeeze(-1)))
+        target = None if self.target_key is None else tensordict.get(self.target_key)
+        d2 = task.sq_distance(nxt[..., :2], target)
+        success = task.success(state[..., :2], nxt[..., :2], next_sq_distance=d2, target=target)
+        success = success.unsqueeze(-1)
+        terminated = success | task.out_of_bounds(nxt[..., :2]).unsqueeze(-1)
+        truncated = (steps >= task.max_steps) & ~terminated
+        # eq. 4.11: an early end pays the last distance once more for every step left
+        missed = torch.where(terminated, task.max_steps - steps, 0).clamp_min_(0)
+        reward = d2.unsqueeze(-1) * (missed.to(d2.dtype) + 1).mul_(-self.reward_scale)
+        out = TensorDict(
+            observation=nxt, step_count=steps, reward=reward, success=success,
+            done=terminated | truncated, terminated=terminated, truncated=truncated,
+            batch_size=tensordict.batch_size, device=self.device,
         )
+        if target is not None:
+            out.set(self.target_key, target)
+        return out

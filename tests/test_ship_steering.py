@@ -8,6 +8,7 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_hrl.envs.ship_steering import (
@@ -81,6 +82,7 @@ def test_random_start_covers_the_field():
 
 
 def test_env_specs_and_rollout():
+    check_env_specs(ShipSteeringEnv(task="gate"))
     env = ShipSteeringEnv(batch_size=[5], task="region")
     check_env_specs(env)
     td = env.rollout(10, break_when_any_done=False)
@@ -88,9 +90,10 @@ def test_env_specs_and_rollout():
     assert (td["next", "reward"] <= 0).all()
 
 
-def _episode_return_eq_4_11(env: ShipSteeringEnv, actions: torch.Tensor) -> tuple[float, float, int]:
-    """Step until done; return (sum of rewards, eq. 4.11 recomputed from the positions, T)."""
-    td = env.reset()
+def _episode_return_eq_4_11(env: ShipSteeringEnv, start: list[float], actions: torch.Tensor
+                            ) -> tuple[float, float, int]:
+    """From ``start``, step until done: (sum of rewards, eq. 4.11 from the positions, T)."""
+    td = env.reset(TensorDict(observation=torch.tensor([start]), batch_size=[1]), set_state=True)
     positions, total = [], 0.0
     for a in actions:
         td["action"] = a.reshape(1, 1)
@@ -98,7 +101,7 @@ def _episode_return_eq_4_11(env: ShipSteeringEnv, actions: torch.Tensor) -> tupl
         total += td["next", "reward"].item()
         positions.append(td["next", "observation"][0, :2])
         done = td["next", "done"].item()
-        td = td["next"]
+        td = env.step_mdp(td)
         if done:
             break
     t = len(positions)
@@ -110,48 +113,86 @@ def _episode_return_eq_4_11(env: ShipSteeringEnv, actions: torch.Tensor) -> tupl
 
 def test_reward_eq_4_11_with_early_termination():
     # Start 1 m south of the region's edge heading north: it enters the region after a few steps.
-    task = ShipTask(goal="region", target=(600.0, 600.0), start=(600.0, 589.0), max_steps=50)
-    env = ShipSteeringEnv(batch_size=[1], task=task)
-    env._reset = _fixed_course(env, 0.0)
-    total, expected, t = _episode_return_eq_4_11(env, torch.zeros(50))
+    env = ShipSteeringEnv(task=ShipTask(goal="region", target=(600.0, 600.0), max_steps=50))
+    total, expected, t = _episode_return_eq_4_11(env, [600.0, 589.0, 0.0, 0.0], torch.zeros(50))
     assert t < 50
     assert total == pytest.approx(expected, rel=1e-5)
 
 
 def test_reward_eq_4_11_truncated_and_out_of_bounds():
-    task = ShipTask(goal="gate", start=(500.0, 2.0), max_steps=30)
-    env = ShipSteeringEnv(batch_size=[1], task=task)
-    env._reset = _fixed_course(env, math.pi)  # heading south: out of bounds after 4 steps
-    total, expected, t = _episode_return_eq_4_11(env, torch.zeros(30))
+    env = ShipSteeringEnv(task=ShipTask(goal="gate", max_steps=30))
+    # heading south from 2 m above the edge: out of bounds after 4 steps
+    total, expected, t = _episode_return_eq_4_11(env, [500.0, 2.0, math.pi, 0.0], torch.zeros(30))
     assert t == 4 and total == pytest.approx(expected, rel=1e-5)
-    env = ShipSteeringEnv(batch_size=[1], task=ShipTask(goal="gate", start=(500.0, 500.0), max_steps=30))
-    env._reset = _fixed_course(env, math.pi / 2)
-    total, expected, t = _episode_return_eq_4_11(env, torch.zeros(30))
+    east = [500.0, 500.0, math.pi / 2, 0.0]
+    total, expected, t = _episode_return_eq_4_11(env, east, torch.zeros(30))
     assert t == 30 and total == pytest.approx(expected, rel=1e-5)
-
-
-def _fixed_course(env: ShipSteeringEnv, theta: float):
-    reset = env._reset
-
-    def _reset(tensordict=None, **kwargs):
-        out = reset(tensordict, **kwargs)
-        env._state[..., 2] = theta
-        env._state[..., 3] = 0.0
-        out["observation"] = env._state.clone()
-        return out
-
-    return _reset
 
 
 def test_reset_mask_only_resets_masked_ships():
     env = ShipSteeringEnv(batch_size=[3], task="gate")
     td = env.reset()
     td["action"] = torch.zeros(3, 1)
-    td = env.step(td)["next"]
-    before = env._state.clone()
+    td = env.step_mdp(env.step(td))
+    before = td["observation"].clone()
     td["_reset"] = torch.tensor([[True], [False], [False]])
-    env.reset(td)
-    assert torch.equal(env._state[1:], before[1:]) and not torch.equal(env._state[0], before[0])
+    after = env.reset(td, set_state=False)
+    assert torch.equal(after["observation"][1:], before[1:])
+    assert not torch.equal(after["observation"][0], before[0])
+    assert after["step_count"].squeeze(-1).tolist() == [0, 1, 1]
+
+
+def test_the_state_travels_in_the_tensordict():
+    """Not batch-locked: any batch of ships, started where the tensordict says, stepped from it."""
+    env = ShipSteeringEnv(task="region")
+    starts = env.reset(TensorDict(batch_size=[7]))
+    assert starts["observation"].shape == (7, 4) and (starts["step_count"] == 0).all()
+    given = starts["observation"][:2].clone()
+    td = env.reset(TensorDict(observation=given, batch_size=[2]), set_state=True)
+    assert torch.equal(td["observation"], given) and (td["step_count"] == 0).all()
+    td["action"] = torch.tensor([[0.5], [-0.5]])
+    out = env.step(td)["next"]
+    expected = ship_step(given, squash_turn_rate(td["action"].squeeze(-1)))
+    torch.testing.assert_close(out["observation"], expected)
+    assert out["step_count"].squeeze(-1).tolist() == [1, 1]
+    # the ships only live in the tensordict: stepping a copy gives the same next state again
+    torch.testing.assert_close(env.step(td.clone())["next", "observation"], out["observation"])
+
+
+def test_per_ship_targets():
+    """With target_key, each ship's reward and success measure against its own target."""
+    env = ShipSteeringEnv(task="diagonal", target_key="subtarget", reward_scale=1.0)
+    check_env_specs(env)
+    # two ships heading north from (50, 50): one target 11 m ahead (reached), one the task's
+    start = TensorDict(observation=torch.tensor([[50.0, 50.0, 0.0, 0.0]] * 2),
+                       subtarget=torch.tensor([[50.0, 61.0], [140.0, 140.0]]), batch_size=[2])
+    td = env.reset(start, set_state=True)
+    assert torch.equal(td["subtarget"], start["subtarget"])
+    td["action"] = torch.zeros(2, 1)
+    td = env.step_mdp(env.step(td))
+    out = env.step(td)["next"]  # the second step
+    assert out["success"].squeeze(-1).tolist() == [True, False]
+    # reached after two steps: the squared distance of the end position, padded by the steps left
+    d2 = torch.tensor([(61.0 - 51.2) ** 2, 90.0**2 + (140.0 - 51.2) ** 2])
+    expected = -d2 * torch.tensor([1.0 + env.task.max_steps - 2, 1.0])
+    torch.testing.assert_close(out["reward"].squeeze(-1), expected, rtol=1e-5, atol=0)
+    # without a given target, every ship's is the task's
+    default = env.reset(TensorDict(batch_size=[3]))["subtarget"]
+    assert (default == torch.tensor([140.0, 140.0])).all()
+    with pytest.raises(ValueError, match="target_key"):
+        ShipSteeringEnv(task="gate", target_key="observation")
+
+
+def test_generator_draws_the_starts():
+    a = ShipSteeringEnv(task="gate", generator=torch.Generator().manual_seed(3))
+    b = ShipSteeringEnv(task="gate", generator=torch.Generator().manual_seed(3))
+    c = ShipSteeringEnv(task="gate", generator=torch.Generator().manual_seed(4))
+    batch = TensorDict(batch_size=[5])
+    first = a.reset(batch.clone())["observation"]
+    assert torch.equal(first, b.reset(batch.clone())["observation"])
+    assert not torch.equal(first, c.reset(batch.clone())["observation"])
+    a.set_seed(3)
+    assert torch.equal(a.reset(batch.clone())["observation"], first)
 
 
 def test_bad_arguments_raise():
@@ -163,3 +204,5 @@ def test_bad_arguments_raise():
         ShipTask(goal="island")
     with pytest.raises(ValueError, match="reward_scale"):
         ShipSteeringEnv(task="gate", reward_scale=0.0)
+    with pytest.raises(TypeError, match="generator"):
+        ShipSteeringEnv(task="gate", generator=0)

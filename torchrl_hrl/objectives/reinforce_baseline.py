@@ -74,7 +74,9 @@ class ReinforceOptimalBaselineLoss(LossModule):
     detached, so that ``loss.backward()`` leaves ``-g`` in the parameters' ``.grad`` and
     ``torch.optim.SGD(policy.parameters(), lr=alpha).step()`` performs ``theta += alpha * g``,
     the thesis's gradient ascent (eq. 2.19). ``g`` is normalised to unit L2 norm when
-    ``normalize`` is set.
+    ``normalize`` is set. The other outputs (``out_keys``) are detached statistics: the
+    ``"gradient"`` ``g``, its raw ``"grad_norm"``, ``"baseline_mean"``, ``"return_mean"`` and
+    ``"return_std"``.
 
     Args:
         policy: the :class:`GaussianLinearPolicy` that produced the actions.
@@ -83,12 +85,8 @@ class ReinforceOptimalBaselineLoss(LossModule):
         normalize: divide the gradient by its L2 norm. Defaults to ``True``.
         baseline: use the optimal baseline (``False``: plain REINFORCE). Defaults to ``True``.
 
-    Attributes:
-        tensor_keys: ``features`` (``"features"``, ``[N, T, K]`` int64), ``action``
-            (``"action"``, ``[N, T, 1]``), ``mask`` (``"mask"``, ``[N, T]`` bool),
-            ``episode_return`` (``"episode_return"``), ``reward`` (``("next", "reward")``), ``loc``
-            (``"loc"``, ``[N, T, 1]``, optional: the means the actions were drawn around; when
-            absent they are recomputed from the current weights).
+    The keys it reads are listed in :class:`ReinforceOptimalBaselineLoss._AcceptedKeys` and set
+    with ``set_keys``.
 
     Examples:
         >>> import torch
@@ -111,7 +109,20 @@ class ReinforceOptimalBaselineLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys this loss reads (see the class docstring)."""
+        """The tensordict keys this loss reads; ``set_keys(name=key)`` changes them.
+
+        Attributes:
+            features (NestedKey): the ``[N, T, K]`` int64 indices of the active tiles.
+                Defaults to ``"features"``.
+            action (NestedKey): the ``[N, T, 1]`` raw actions. Defaults to ``"action"``.
+            mask (NestedKey): the ``[N, T]`` bool valid steps. Defaults to ``"mask"``.
+            episode_return (NestedKey): each episode's return, ``[N]`` or repeated along ``T``.
+                Defaults to ``"episode_return"``.
+            reward (NestedKey): the per-step rewards, summed under the mask when
+                ``episode_return`` is absent. Defaults to ``("next", "reward")``.
+            loc (NestedKey): optional ``[N, T, 1]`` means the actions were drawn around; when
+                absent they are recomputed from the current weights. Defaults to ``"loc"``.
+        """
 
         features: NestedKey = "features"
         action: NestedKey = "action"
@@ -121,7 +132,8 @@ class ReinforceOptimalBaselineLoss(LossModule):
         loc: NestedKey = "loc"
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss_reinforce"]
+    out_keys = ["loss_reinforce", "gradient", "grad_norm", "baseline_mean", "return_mean",
+                "return_std"]
 
     def __init__(self, policy: GaussianLinearPolicy, *, normalize: bool = True, baseline: bool = True):
         if not isinstance(policy, GaussianLinearPolicy):
