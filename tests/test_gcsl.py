@@ -3,6 +3,8 @@ and a fast GCSL learning test."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from recipes_util import load_recipe
@@ -13,7 +15,7 @@ from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_hrl.envs import PointNavEnv
-from torchrl_hrl.goal_relabel import METHODS, make_goal_relabel_agent
+from torchrl_hrl.goal_relabel import METHODS, GCSLAgent, TD3GoalAgent, make_goal_relabel_agent
 from torchrl_hrl.modules.networks import make_actor
 from torchrl_hrl.objectives.gcsl import GCSLLoss
 
@@ -116,32 +118,44 @@ def test_reduction_none_and_l1():
 
 def test_agent_arguments_are_checked():
     env = PointNavEnv(batch_size=[2])
+    specs = env.full_observation_spec, env.full_action_spec
     with pytest.raises(ValueError, match="method must be one of"):
-        make_goal_relabel_agent(env, "ppo", success_radius=1.0, goal_key="target")
+        make_goal_relabel_agent(*specs, "ppo", success_radius=1.0, goal_key="target")
     with pytest.raises(ValueError, match="strategy must be one of"):
-        make_goal_relabel_agent(env, "td3_her", success_radius=1.0, goal_key="target", strategy="random")
+        make_goal_relabel_agent(*specs, "td3_her", success_radius=1.0, goal_key="target",
+                                strategy="random")
     with pytest.raises(ValueError, match="goal_key"):
-        make_goal_relabel_agent(env, "gcsl", success_radius=1.0)  # PointNavEnv's goal is "target"
+        make_goal_relabel_agent(*specs, "gcsl", success_radius=1.0)  # the env's goal: "target"
     with pytest.raises(ValueError, match="success_radius"):
-        make_goal_relabel_agent(env, "gcsl", success_radius=-1.0, goal_key="target")
+        make_goal_relabel_agent(*specs, "gcsl", success_radius=-1.0, goal_key="target")
     with pytest.raises(ValueError, match="batch_size"):
-        make_goal_relabel_agent(env, "td3", success_radius=1.0, goal_key="target", batch_size=0)
+        make_goal_relabel_agent(*specs, "td3", success_radius=1.0, goal_key="target", batch_size=0)
+    with pytest.raises(ValueError, match="action_key"):
+        make_goal_relabel_agent(*specs, "td3", success_radius=1.0, goal_key="target",
+                                action_key="steer")
+    with pytest.raises(TypeError, match="observation_spec"):
+        make_goal_relabel_agent(env.full_observation_spec["observation"], env.full_action_spec,
+                                "td3", success_radius=1.0, goal_key="target")
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_agents_store_the_sparse_reward_and_reload(method):
     torch.manual_seed(0)
     env = PointNavEnv(batch_size=[4], max_steps=10, success_radius=1.0)
-    agent = make_goal_relabel_agent(env, method, success_radius=1.0, goal_key="target", num_cells=(8,),
-                                    batch_size=8)
+    specs = env.full_observation_spec, env.full_action_spec
+    agent = make_goal_relabel_agent(*specs, method, success_radius=1.0, goal_key="target",
+                                    num_cells=(8,), batch_size=8)
+    assert isinstance(agent, GCSLAgent if method == "gcsl" else TD3GoalAgent)
+    assert agent.method == method
+    assert [f.name for f in dataclasses.fields(agent)][:3] == ["method", "actor", "policy"]
     frames = env.rollout(10, agent.policy, break_when_any_done=False)
     assert agent.extend(frames) == 40
     stored = agent.buffer.storage[:]
     assert set(stored["next", "reward"].unique().tolist()) <= {0.0, -1.0}
     assert agent.update(3)
     state = agent.state_dict()
-    other = make_goal_relabel_agent(env, method, success_radius=1.0, goal_key="target", num_cells=(8,),
-                                    batch_size=8)
+    other = make_goal_relabel_agent(*specs, method, success_radius=1.0, goal_key="target",
+                                    num_cells=(8,), batch_size=8)
     other.load_state_dict(state)
     obs = frames[:, 0].select("observation", "target")
     assert torch.equal(other.actor(obs.clone())["action"], agent.actor(obs.clone())["action"])

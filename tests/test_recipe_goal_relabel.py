@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 
 import pytest
 import torch
@@ -30,10 +32,15 @@ def test_smoke_preset_writes_everything(tmp_path):
         assert summary[f"{method}/frames"] == 1200
         assert 0.0 <= summary[f"eval/{method}_success"] <= 1.0
         assert summary[f"{method}/wall_seconds"] > 0
-    assert summary["frames"] == 3 * 1200
-    header = rows(out / "metrics.csv")[0].keys()
-    assert {"eval/td3_her_success", "eval/gcsl_success", "eval/td3_success", "time/gcsl_wall_seconds",
-            "train/td3_her_loss_qvalue", "train/gcsl_loss_bc"} <= set(header)
+    assert summary["frames"] == 3 * 1200 and summary["device"] == "cpu"
+    metrics = rows(out / "metrics.csv")
+    expected = {"eval/td3_her_success", "eval/gcsl_success", "eval/td3_success", "time/wall_seconds",
+                "train/td3_her_loss_qvalue", "train/gcsl_loss_bc", "train/td3_frames"}
+    assert expected <= set(metrics[0])
+    # a row per collector batch of 400 frames, the frames counted over the methods
+    assert len(metrics) == 3 * 3
+    assert [float(r["frames"]) for r in metrics] == [400.0 * (i + 1) for i in range(9)]
+    assert (out / "policy.pt").exists()
 
 
 def test_same_seed_same_metrics(tmp_path):
@@ -60,13 +67,40 @@ def test_resume_skips_the_completed_methods(tmp_path):
     assert len(after) == len(before) + 2
 
 
+def test_ctrl_c_then_resume_reruns_the_interrupted_method(tmp_path, monkeypatch):
+    """SIGINT during the second method: --resume keeps the first method's rows, reruns the second
+    from its start and ends with the uninterrupted run's rows, none twice."""
+    recipe.main(tiny(tmp_path / "full", "--methods", "gcsl", "td3"))
+    evaluate, calls = recipe.evaluate, []
+
+    def interrupted(actor, cfg):
+        calls.append(1)
+        if len(calls) == 3:  # gcsl evaluates at 200 and 400 frames, td3 first at 200 of its own
+            os.kill(os.getpid(), signal.SIGINT)
+        return evaluate(actor, cfg)
+
+    monkeypatch.setattr(recipe, "evaluate", interrupted)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        recipe.main(tiny(out, "--methods", "gcsl", "td3"))
+    assert [float(r["frames"]) for r in rows(out / "metrics.csv")] == [200.0, 400.0, 600.0]
+    monkeypatch.setattr(recipe, "evaluate", evaluate)
+    recipe.main(tiny(out, "--methods", "gcsl", "td3", "--resume"))
+    full = without_time(rows(tmp_path / "full" / "metrics.csv"))
+    assert without_time(rows(out / "metrics.csv")) == full
+
+
 def test_bad_settings_are_rejected(tmp_path):
     with pytest.raises(SystemExit, match="--preset must be one of"):
         recipe.parse_config(["--preset", "huge"])
     with pytest.raises(SystemExit, match="multiple of num_envs"):
         recipe.main(tiny(tmp_path, "--total-frames", "900"))
-    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+    with pytest.raises(SystemExit, match="nothing to resume"):
         recipe.main(tiny(tmp_path / "empty", "--resume"))
+    with pytest.raises(SystemExit, match="--num-envs must be >= 1"):
+        recipe.parse_config(["--num-envs", "0"])
+    with pytest.raises(SystemExit, match="--device"):
+        recipe.parse_config(["--device", "tpu9"])
 
 
 def test_td3_with_her_learns_on_a_tiny_budget(tmp_path):

@@ -256,13 +256,14 @@ def make_her_replay_buffer(reward_fn: Callable[[TensorDictBase], torch.Tensor], 
                            goal_key: NestedKey = "goal",
                            achieved_goal_key: NestedKey = ("next", "observation"),
                            end_key: NestedKey = ("next", "trajectory_end"),
-                           reward_key: NestedKey = ("next", "reward")) -> HERReplayBuffer:
+                           reward_key: NestedKey = ("next", "reward"),
+                           device: str | torch.device = "cpu") -> HERReplayBuffer:
     """TorchRL's ``HERReplayBuffer`` on a ``LazyTensorStorage``, keyed for this project.
 
     Extend it with :func:`flatten_trajectories` of collector frames (which writes ``end_key``).
     The achieved goal of a transition is read at ``achieved_goal_key`` of the goal's source
     transition, so with ``("next", "observation")`` a relabeled goal is a state the episode
-    reached (``"future"``: at or after ``s_{t+1}``).
+    reached (``"future"``: at or after ``s_{t+1}``). The storage lives on ``device``.
 
     Examples:
         >>> import torch
@@ -286,4 +287,5 @@ def make_her_replay_buffer(reward_fn: Callable[[TensorDictBase], torch.Tensor], 
                            goal_key=check_key(goal_key, "goal_key"),
                            achieved_goal_key=check_key(achieved_goal_key, "achieved_goal_key"),
                            reward_key=check_key(reward_key, "reward_key"), end_key=check_key(end_key, "end_key"),
-                           storage=LazyTensorStorage(capacity), batch_size=batch_size)
+                           storage=LazyTensorStorage(capacity, device=device),
+                           batch_size=batch_size)
