@@ -143,7 +143,7 @@ def input_policy(env: EnvBase, state_keys: Sequence[NestedKey], seed: int = 0):
         td.update(env.full_action_spec.rand())
         for key, spec in specs.items():
             value = spec.zero()
-            td.set(key, torch.randn(value.shape, generator=gen).to(value.dtype) * 2)
+            td.set(key, (torch.randn(value.shape, generator=gen) * 2).to(value.dtype))
         return td
 
     return policy

@@ -32,11 +32,14 @@ from torchrl.envs import EnvBase, TensorDictPrimer
 from torchrl.modules import MLP, QValueModule
 from torchrl.testing.mocking_classes import MultiKeyCountingEnv
 
-from torchrl_hrl.envs import PointNavEnv, StochasticDecisionEnv
-from torchrl_hrl.modules import make_meta_controller
+from torchrl_hrl.envs import PointNavEnv, ShipSteeringEnv, StochasticDecisionEnv
+from torchrl_hrl.envs.ship_steering import TASKS
+from torchrl_hrl.hac import HACLevelEpisodes
+from torchrl_hrl.hpg import TopLevelFrame
+from torchrl_hrl.modules import GaussianLinearPolicy, make_meta_controller
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.modules.networks import make_actor
-from torchrl_hrl.objectives import GCSLLoss, HACLoss, HDQNLoss
+from torchrl_hrl.objectives import GCSLLoss, HACLoss, HDQNLoss, ReinforceOptimalBaselineLoss
 from torchrl_hrl.objectives.hac import make_hac_critic
 from torchrl_hrl.transforms import (
     DelayedReward,
@@ -46,6 +49,8 @@ from torchrl_hrl.transforms import (
     IntrinsicReward,
     OffPolicyGoalCorrection,
     OptionTracker,
+    TileCoder,
+    TileCoding,
 )
 
 torch.set_num_threads(1)
@@ -255,6 +260,42 @@ class TestOptionTracker(CarriedStateContract, EnvOnlyContract):
         return {"observation_key": "no_such_observation"}
 
 
+class TestTileCoding(EnvTransformContract, ReplayBufferTransformContract):
+    parallel_layout = "nested"
+
+    def make_env(self, layout, batch_size=()):
+        if layout == "grouped":
+            return MultiKeyCountingEnv(batch_size=batch_size)
+        env = ShipSteeringEnv(batch_size=batch_size, task="gate")
+        # The ship reads its observation back as its state: copy it under "nested".
+        return nest_env(env, ["observation"], copy=True) if layout == "nested" else env
+
+    def coder(self, layout) -> TileCoder:
+        if layout == "grouped":
+            return TileCoder([0.0, 0.0], [8.0, 8.0], [4, 4], num_tilings=2)
+        ship = ShipSteeringEnv(task="gate")
+        return TileCoder(ship.state_low, ship.state_high, [4, 4, 4, 2], num_tilings=2)
+
+    def make_transform(self, layout, **overrides):
+        # Dense features on flat keys, tile indices on the others: both outputs are covered.
+        kwargs = {
+            "in_key": key_in(layout, "observation"),
+            "out_key": key_in(layout, "features"),
+            "as_index": layout != "flat",
+        }
+        return TileCoding(self.coder(layout), **{**kwargs, **overrides})
+
+    def outputs(self, layout):
+        key = key_in(layout, "features")
+        return [key, next_of(key)]
+
+    def malformed_keys(self):
+        return {"in_key": 3, "out_key": ("features", 1)}
+
+    def missing_key(self, layout):
+        return {"in_key": "no_such_observation"}
+
+
 class TestDiscriminatorReward(EnvTransformContract, ReplayBufferTransformContract):
     parallel_layout = "grouped"
 
@@ -336,6 +377,64 @@ class TestDelayedReward(CarriedStateContract, EnvOnlyContract):
 
     def missing_key(self, layout):
         return {"reward_key": "no_such_reward"}
+
+
+class TestHACLevelEpisodes(CarriedStateContract, EnvOnlyContract):
+    # One hierarchy per env: its levels' counters are per env, not per agent.
+    layouts = ("flat", "nested")
+    carried_keys = {
+        layout: [key_in(layout, ("hac", k)) for k in ("attempts", "steps", "ended")]
+        for layout in ("flat", "nested")
+    }
+
+    def make_env(self, layout, batch_size=()):
+        env = PointNavEnv(batch_size=batch_size, target=(3.0, 0.0))
+        return nest_env(env, ["observation", "target"]) if layout == "nested" else env
+
+    def make_transform(self, layout, **overrides):
+        kwargs = {
+            "observation_key": key_in(layout, "observation"),
+            "end_goal_key": key_in(layout, "target"),
+            "state_key": key_in(layout, "hac"),
+        }
+        return HACLevelEpisodes(
+            num_levels=2,
+            horizon=3,
+            end_goal_dims=[0, 1],
+            subgoal_dims=[0, 1],
+            end_threshold=0.2,
+            subgoal_threshold=0.2,
+            **{**kwargs, **overrides},
+        )
+
+    def outputs(self, layout):
+        return [next_of(key_in(layout, "hac"))]
+
+    def malformed_keys(self):
+        return {"observation_key": 3, "state_key": ("hac", 1), "end_goal_key": ""}
+
+    def missing_key(self, layout):
+        return {"observation_key": "no_such_observation"}
+
+
+class TestTopLevelFrame(EnvTransformContract, EnvOnlyContract):
+    # Its observation, reward, done and step-count keys are fixed: flat keys only.
+    layouts = ("flat",)
+
+    def make_env(self, layout, batch_size=()):
+        return ShipSteeringEnv(batch_size=batch_size, task="horizontal")
+
+    def make_transform(self, layout, **overrides):
+        return TopLevelFrame(TASKS["region"], max_steps=600, stop_on_success=True, **overrides)
+
+    def outputs(self, layout):
+        return [next_of(k) for k in ("top_success", "out_of_world")]
+
+    def malformed_keys(self):
+        return {"rotation_key": 3, "offset_key": ("offset", 1)}
+
+    def missing_key(self, layout):
+        return {}  # no argument names an entry of the env
 
 
 class TestOffPolicyGoalCorrection(ReplayBufferOnlyContract):
@@ -608,3 +707,28 @@ class TestHDQNLoss(LossContract):
         return TensorDict(
             controller=relayout(step, layout), meta_controller=relayout(option, layout)
         )
+
+
+class TestReinforceOptimalBaselineLoss(LossContract):
+    # One linear policy over the tiles of a single agent's episodes: no per-agent layout.
+    layouts = ("flat", "nested")
+
+    def make_loss(self, layout):
+        loss = ReinforceOptimalBaselineLoss(GaussianLinearPolicy(5, init_std=1.0))
+        keys = ("features", "action", "mask", "episode_return", "loc")
+        loss.set_keys(**{k: loss_key(layout, k) for k in keys})
+        return loss
+
+    def make_batch(self, layout):
+        episodes = TensorDict(
+            features=torch.tensor([[[0], [1], [2]], [[0], [3], [4]], [[1], [2], [4]]]),
+            action=torch.tensor(
+                [[[1.0], [0.0], [0.5]], [[-1.0], [0.5], [0.0]], [[0.2], [-0.3], [0.1]]]
+            ),
+            mask=torch.tensor([[True, True, False], [True, True, True], [True, False, False]]),
+            episode_return=torch.tensor([-1.0, -3.0, -2.0]).reshape(3, 1).expand(3, 3),
+            batch_size=[3, 3],
+        )
+        if layout == "flat":
+            return episodes
+        return TensorDict(nested=episodes, batch_size=[3, 3])
