@@ -35,10 +35,14 @@ from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
-# Relative goals over the position and joint dims, qpos[:15]: x, y, z, the torso quaternion,
-# then (hip, ankle) for each of the four legs.
-GOAL_DIMS = list(range(15))
-GOAL_BOUND = [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4
+#: The high level's relative goals, by --goal-space: observation dims and their bound (the box is
+#: [-bound, bound]). "full" is the paper's: qpos[:15], i.e. x, y, z, the torso quaternion, then
+#: (hip, ankle) for each of the four legs. "xy" is the authors' code's x-y configuration: the
+#: torso's x and y within +-10.
+GOAL_SPACES = {
+    "full": (list(range(15)), [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4),
+    "xy": ([0, 1], [10.0, 10.0]),
+}
 
 
 @dataclass
@@ -73,6 +77,8 @@ class Config(RunConfig):
     """Deterministic evaluation episodes per evaluation target."""
     c: int = 10
     """The high level's period."""
+    goal_space: Literal["full", "xy"] = "full"
+    """The high level's relative goals: 15 position and joint dims (paper) or the torso's x-y."""
     num_cells: tuple[int, ...] = (300, 300)
     """Hidden layers of every actor and critic."""
     actor_lr: float = 1e-4
@@ -110,6 +116,12 @@ def parse_config(argv: list[str]) -> Config:
     if cfg.workers < 0:
         raise SystemExit(f"error: --workers must be >= 0, got {cfg.workers}")
     return cfg
+
+
+def goal_space(cfg: Config) -> GoalSpace:
+    """The relative goals of ``--goal-space``."""
+    dims, bound = GOAL_SPACES[cfg.goal_space]
+    return GoalSpace(dims=dims, low=[-b for b in bound], high=bound)
 
 
 def env_id(cfg: Config) -> str:
@@ -201,14 +213,14 @@ def make_collector(cfg: Config, agent: HIRO, frames_done: int = 0,
 
 
 def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
-    """HIRO on the task: relative goals over qpos[:15], x and y hidden from the low level."""
+    """HIRO on the task: relative goals of ``--goal-space``, x and y hidden from the low level."""
     gather = not info.EVAL_TARGETS
     probe = base_env_factory(cfg)()  # its specs only
     observation_spec, action_spec = probe.full_observation_spec, probe.full_action_spec
     probe.close()
     return make_hiro(
         observation_spec, action_spec,
-        GoalSpace(dims=GOAL_DIMS, low=[-b for b in GOAL_BOUND], high=GOAL_BOUND), c=cfg.c,
+        goal_space(cfg), c=cfg.c,
         high_keys=("observation",) if gather else ("observation", "target"),
         # x and y are hidden from the low level
         low_observation_dims=list(range(2, info.observation_space["observation"].shape[0])),

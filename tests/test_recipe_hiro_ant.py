@@ -36,6 +36,22 @@ def test_smoke_other_tasks(tmp_path, env):
     assert (tmp_path / env / "trajectory.png").exists()
 
 
+@pytest.mark.parametrize(("space", "dims"), [("full", list(range(15))), ("xy", [0, 1])])
+def test_goal_space_flag_sets_the_goals_and_the_intrinsic_reward(space, dims):
+    """--goal-space xy: 2-dim goals within +-10, the low level rewarded on x-y only."""
+    cfg = recipe.parse_config(["--preset", "smoke", "--goal-space", space])
+    agent = recipe.build_agent(cfg, recipe.task(cfg))
+    assert agent.goal_spec.shape[-1] == len(dims)
+    assert agent.goal_spec.space.high[:2].tolist() == [10.0, 10.0]
+    env = recipe.env_factory(cfg, agent)()
+    torch.manual_seed(0)
+    td = env.rollout(3, agent.policy)
+    s, s_next, goal = td["observation"], td["next", "observation"], td["goal"]
+    expected = -(s[:, dims] + goal - s_next[:, dims]).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(td["next", "intrinsic_reward"], expected)
+    env.close()
+
+
 def test_resume_continues_frames_and_metrics(tmp_path):
     out = tmp_path / "run"
     args = ["--preset", "smoke", "--out", str(out), "--eval-every", "300", "--checkpoint-every", "300",
