@@ -32,6 +32,7 @@ from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.experiment import MetricsWriter, parse_preset_config
 from torchrl_hrl.goal_relabel import METHODS, GoalRelabelAgent, make_goal_relabel_agent
 from torchrl_hrl.plotting import plot_curves
+from torchrl_hrl.saved_policy import PolicyExport
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 LABELS = {"td3_her": "TD3 + HER", "gcsl": "GCSL", "td3": "TD3 (no relabeling)"}
@@ -266,7 +267,15 @@ def train_method(
         eval_every=cfg.eval_every,
         checkpoint_every=cfg.checkpoint_every,
         evaluate=greedy,
-        policy=agent.actor,
+        policy=PolicyExport(
+            agent.actor,
+            "goal_relabel",
+            dict(observation_spec=env.full_observation_spec, action_spec=env.full_action_spec,
+                 method=method, success_radius=cfg.success_radius, goal_key="target",
+                 num_cells=cfg.num_cells, exploration_sigma=cfg.exploration_sigma),
+            dict(observation_spec=env.full_observation_spec, action_spec=env.full_action_spec),
+            recipe="goal_relabel",
+        ),
         desc=method,
         show=(f"eval/{method}_success",),
     )

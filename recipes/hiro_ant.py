@@ -33,6 +33,7 @@ from torchrl_hrl.envs.torchrl_factory import make_torchrl_env
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.plotting import plot_curves
+from torchrl_hrl.saved_policy import hiro_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 #: The high level's relative goals, by --goal-space: observation dims and their bound (the box is
@@ -212,12 +213,18 @@ def make_collector(cfg: Config, agent: HIRO, frames_done: int = 0,
     return collector
 
 
+def task_specs(cfg: Config):
+    """The task env's observation and action specs, which policy.pt records."""
+    probe = base_env_factory(cfg)()
+    specs = probe.full_observation_spec, probe.full_action_spec
+    probe.close()
+    return specs
+
+
 def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
     """HIRO on the task: relative goals of ``--goal-space``, x and y hidden from the low level."""
     gather = not info.EVAL_TARGETS
-    probe = base_env_factory(cfg)()  # its specs only
-    observation_spec, action_spec = probe.full_observation_spec, probe.full_action_spec
-    probe.close()
+    observation_spec, action_spec = task_specs(cfg)
     return make_hiro(
         observation_spec, action_spec,
         goal_space(cfg), c=cfg.c,
@@ -252,7 +259,9 @@ def main(cfg: Config) -> dict:
                                high_updates_per_segment=cfg.high_updates_per_segment)
     state = train(collector, agent, step, run=run, state=state,
                   total_frames=cfg.total_frames, eval_every=cfg.eval_every,
-                  checkpoint_every=cfg.checkpoint_every, evaluate=evaluate_now, policy=agent.policy,
+                  checkpoint_every=cfg.checkpoint_every, evaluate=evaluate_now,
+                  policy=hiro_export(agent, *task_specs(cfg), low_sigma=cfg.low_sigma,
+                                     high_sigma=cfg.high_sigma, recipe="hiro_ant"),
                   desc=f"hiro {cfg.env}")
 
     metric = "eval/return" if gather else "eval/success"

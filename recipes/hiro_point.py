@@ -26,6 +26,7 @@ from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.plotting import plot_curves, plot_topdown
+from torchrl_hrl.saved_policy import hiro_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 
@@ -182,7 +183,10 @@ def main(cfg: Config) -> dict:
 
     state = train(collector, agent, step, run=run, state=state, total_frames=cfg.total_frames,
                   eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every,
-                  evaluate=evaluate_now, policy=agent.policy, desc="hiro_point",
+                  evaluate=evaluate_now, desc="hiro_point",
+                  policy=hiro_export(agent, base.full_observation_spec, base.full_action_spec,
+                                     low_sigma=cfg.low_noise, high_sigma=cfg.high_noise * cfg.goal_bound,
+                                     recipe="hiro_point"),
                   show=("eval/success",))
 
     plot_curves(run.dir / "learning_curve.png", {"HIRO": run.log.series("eval/success")},

@@ -400,9 +400,25 @@ class Run:
         save_checkpoint(self.checkpoint_path, {"agent": agent.state_dict(), "loop": dict(loop),
                                                "rng": rng_state()})
 
-    def save_policy(self, policy: torch.nn.Module) -> Path:
-        """Write the acting modules' parameters alone to ``policy.pt`` beside the checkpoint."""
+    def save_policy(self, policy) -> Path:
+        """Write ``policy.pt`` beside the checkpoint.
+
+        A :class:`~torchrl_hrl.saved_policy.PolicyExport` gives the self-describing file that
+        :func:`~torchrl_hrl.saved_policy.load_policy` reads without the recipe (with this run's
+        config); a bare ``torch.nn.Module`` gives its parameters alone, which only a rebuilt copy
+        of the same modules can load. Either way the state dict is under ``"policy"``.
+        """
+        from torchrl_hrl.saved_policy import PolicyExport, save_policy
+
         path = self.dir / self.POLICY
+        if isinstance(policy, PolicyExport):
+            config = dataclasses.asdict(self.config) if dataclasses.is_dataclass(self.config) else {}
+            return save_policy(path, policy.policy, builder=policy.builder,
+                               builder_kwargs=policy.builder_kwargs, env_info=policy.env_info,
+                               recipe=policy.recipe, config=config)
+        if not isinstance(policy, torch.nn.Module):
+            raise TypeError(f"policy must be a PolicyExport or a torch.nn.Module, got "
+                            f"{type(policy).__name__}")
         save_checkpoint(path, {"policy": policy.state_dict()})
         return path
 

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from torchrl_hrl.experiment import Run, RunConfig
+from torchrl_hrl.saved_policy import PolicyExport
 
 __all__ = ["LoopState", "Run", "RunConfig", "Stateful", "crossed", "train"]
 
@@ -146,7 +147,7 @@ def train(
     eval_every: int,
     checkpoint_every: int,
     evaluate: Callable[[LoopState], Mapping[str, float]] | None = None,
-    policy: torch.nn.Module | None = None,
+    policy: PolicyExport | torch.nn.Module | None = None,
     update_weights: bool = True,
     desc: str = "train",
     show: tuple[str, ...] = ("eval/success", "eval/return"),
@@ -167,7 +168,9 @@ def train(
         total_frames: the run's whole budget, frames before a resume included.
         eval_every / checkpoint_every: in frames; both also happen at the end.
         evaluate: ``evaluate(state) -> eval/ metrics`` (deterministic episodes), or ``None``.
-        policy: the acting modules, saved alone to ``policy.pt`` with every checkpoint.
+        policy: the acting policy, saved to ``policy.pt`` with every checkpoint: a
+            :class:`~torchrl_hrl.saved_policy.PolicyExport` (loadable with
+            :func:`~torchrl_hrl.saved_policy.load_policy`) or bare modules (parameters alone).
         update_weights: call the collector's ``update_policy_weights_()`` after each step.
         desc: the progress bar's label.
         show: the evaluation metrics shown on the progress bar, when present.

@@ -1,0 +1,229 @@
+"""Evaluate the policy a recipe saved in its run folder, and watch it.
+
+    python recipes/evaluate.py runs/hiro_point/20250101-120000                 # prints, writes evaluation.json
+    python recipes/evaluate.py RUN_DIR --episodes 50 --seed 1
+    python recipes/evaluate.py RUN_DIR --video rollout.gif                     # or .mp4 (needs imageio-ffmpeg)
+    python recipes/evaluate.py RUN_DIR --video rollout.gif --video-every 5     # a frame every 5 steps
+
+Reads RUN_DIR/config.json and RUN_DIR/policy.pt, loads the policy with
+``torchrl_hrl.saved_policy.load_policy`` (no replay buffers, no optimisers), rebuilds the recipe's
+evaluation env and runs the recipe's own deterministic evaluation: the ``eval/`` metrics have the
+names (and, with the run's seed, the values) of its metrics.csv. Writes RUN_DIR/evaluation.json.
+
+``--video`` draws the evaluation episode top-down, one frame per env step: the path so far, the
+subgoals the high level has set so far (absolute positions ``s_t + g_t``), the target and the
+arena (walls, and for the Ant tasks the chasm, movable blocks or apples).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from torchrl_hrl.experiment import write_json
+from torchrl_hrl.saved_policy import load_policy, policy_env, policy_info, policy_transforms
+
+RECIPES_DIR = Path(__file__).resolve().parent
+
+
+@dataclass
+class Evaluation:
+    """One recipe's evaluation of a loaded policy.
+
+    Attributes:
+        metrics: the recipe's ``eval/`` metrics.
+        episode: one deterministic episode ``[T]`` (for the video), or ``None``.
+        draw: ``draw(png_path, episode, t)`` draws the episode's first ``t`` steps top-down.
+    """
+
+    metrics: dict[str, float]
+    episode: Any = None
+    draw: Callable[[Path, Any, int], None] | None = None
+
+
+def import_recipe(name: str) -> ModuleType:
+    """``recipes/<name>.py`` as a module (evaluate.py is itself a recipe)."""
+    path = RECIPES_DIR / f"{name}.py"
+    if not path.is_file():
+        raise SystemExit(f"error: the policy was saved by recipe {name!r}, but {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"recipes_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while building Config
+    spec.loader.exec_module(module)
+    return module
+
+
+def _tuples(value: Any) -> Any:
+    """JSON's lists back into the tuples the recipes' configs hold."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def recipe_config(module: ModuleType, config: dict[str, Any], **overrides: Any):
+    """The recipe's ``Config`` from config.json's values, with ``overrides`` on top."""
+    fields = {f.name for f in dataclasses.fields(module.Config)}
+    values = {k: _tuples(v) for k, v in config.items() if k in fields}
+    return dataclasses.replace(module.Config(**values), **overrides)
+
+
+def _hiro_agent(path: Path, policy) -> SimpleNamespace:
+    """What the HIRO recipes' evaluate() reads from their agent: the policy and its env transforms."""
+    return SimpleNamespace(policy=policy, make_transforms=lambda: policy_transforms(path),
+                           wrap_env=lambda env: policy_env(path, env))
+
+
+def _subgoals(episode, dims=slice(0, 2)):
+    refreshed = episode["goal_refreshed"].squeeze(-1)
+    return (episode["observation"][..., dims] + episode["goal"][..., :2])[refreshed]
+
+
+def evaluate_hiro_point(module: ModuleType, cfg, path: Path) -> Evaluation:
+    cfg = module.with_task_defaults(cfg)
+    policy = load_policy(path, policy_env(path, module.make_env(cfg, 1)))
+    metrics, episode = module.evaluate(_hiro_agent(path, policy), cfg)
+    arena = module.make_env(cfg, 1)
+
+    def draw(png: Path, ep, t: int) -> None:
+        from torchrl_hrl.plotting import plot_topdown
+
+        positions = torch.cat([ep["observation"][:1], ep["next", "observation"][:t]])
+        plot_topdown(png, positions=positions, subgoals=_subgoals(ep[: t + 1]), target=cfg.eval_target,
+                     walls=arena.walls, success_radius=arena.success_radius, title=f"step {t}")
+
+    return Evaluation(metrics, episode.cpu(), draw)
+
+
+def evaluate_hiro_ant(module: ModuleType, cfg, path: Path) -> Evaluation:
+    from torchrl_hrl.envs.ant_maze import plot_task
+
+    info = module.task(cfg)
+    policy = load_policy(path, policy_env(path, module.base_env_factory(cfg)()))
+    metrics, episode = module.evaluate(_hiro_agent(path, policy), cfg, info)
+    target = list(info.EVAL_TARGETS)[-1] if info.EVAL_TARGETS else None
+
+    def draw(png: Path, ep, t: int) -> None:
+        positions = torch.cat([ep["observation"][:1, :2], ep["next", "observation"][:t, :2]])
+        plot_task(info, png, positions=positions, subgoals=_subgoals(ep[: t + 1]), target=target,
+                  title=f"{cfg.env}, step {t}")
+
+    return Evaluation(metrics, episode.cpu(), draw)
+
+
+def evaluate_goal_relabel(module: ModuleType, cfg, path: Path) -> Evaluation:
+    """The method whose actor policy.pt holds (the last one trained), under its eval/ names."""
+    method = policy_info(path)["builder_kwargs"]["method"]
+    policy = load_policy(path, module.make_env(cfg, 1))
+    return Evaluation({f"eval/{method}_{k}": v for k, v in module.evaluate(policy, cfg).items()})
+
+
+#: recipe name -> evaluate(recipe module, config, policy path).
+EVALUATORS: dict[str, Callable[[ModuleType, Any, Path], Evaluation]] = {
+    "hiro_point": evaluate_hiro_point,
+    "hiro_ant": evaluate_hiro_ant,
+    "goal_relabel": evaluate_goal_relabel,
+}
+
+
+#: the recipes whose evaluation returns an episode to draw.
+VIDEOS = ("hiro_point", "hiro_ant")
+
+
+def video_path(path: Path) -> Path:
+    """``path``, or the same name as .gif when an MP4 cannot be written here."""
+    if path.suffix not in (".mp4", ".gif"):
+        raise SystemExit(f"error: --video must end in .mp4 or .gif, got {path}")
+    if path.suffix == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+        gif = path.with_suffix(".gif")
+        print(f"note: MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); writing {gif} instead")
+        return gif
+    return path
+
+
+def write_video(path: Path, evaluation: Evaluation, *, every: int = 1, fps: int = 10) -> int:
+    """Draw the episode at steps 0, ``every``, 2 ``every``, ... into ``path`` (MP4 or GIF);
+    returns the number of frames."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    steps = evaluation.episode.shape[0]
+    frames = []
+    with tempfile.TemporaryDirectory() as tmp:
+        png = Path(tmp) / "frame.png"
+        for t in tqdm(range(0, steps + 1, every), desc="video", unit="frame"):
+            evaluation.draw(png, evaluation.episode, t)
+            frames.append(iio.imread(png)[..., :3])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
+    else:
+        iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264")
+    return len(frames)
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path, help="a recipe's run folder (holding config.json, policy.pt)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="evaluation episodes (default: the recipe's eval_episodes)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the run (default: the run's; its evaluation uses seed + 10000)")
+    parser.add_argument("--video", type=Path, default=None, help="write a rollout video (.mp4 or .gif)")
+    parser.add_argument("--video-every", type=int, default=1,
+                        help="draw every this many env steps (1: every step; drawing is slow)")
+    args = parser.parse_args(argv)
+    if args.video_every < 1:
+        raise SystemExit(f"error: --video-every must be >= 1, got {args.video_every}")
+    if args.episodes is not None and args.episodes < 1:
+        raise SystemExit(f"error: --episodes must be >= 1, got {args.episodes}")
+    return args
+
+
+def main(argv: list[str]) -> dict[str, Any]:
+    args = parse_args(argv)
+    run_dir: Path = args.run_dir
+    missing = [name for name in ("config.json", "policy.pt") if not (run_dir / name).is_file()]
+    if missing:
+        raise SystemExit(f"error: {run_dir} is not a run folder with a saved policy: no {', '.join(missing)}")
+    path = run_dir / "policy.pt"
+    try:
+        info = policy_info(path)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+    recipe = info["recipe"]
+    if recipe not in EVALUATORS:
+        raise SystemExit(f"error: {path} was saved by recipe {recipe!r}; evaluate.py knows "
+                         f"{sorted(EVALUATORS)}")
+    video = None if args.video is None else video_path(args.video)
+    if video is not None and recipe not in VIDEOS:
+        raise SystemExit(f"error: --video: evaluate.py draws episodes of {sorted(VIDEOS)}, not {recipe!r}")
+    module = import_recipe(recipe)
+    overrides = {k: v for k, v in (("eval_episodes", args.episodes), ("seed", args.seed)) if v is not None}
+    cfg = recipe_config(module, json.loads((run_dir / "config.json").read_text()), **overrides)
+    torch.manual_seed(cfg.seed)
+    start = time.perf_counter()
+    evaluation = EVALUATORS[recipe](module, cfg, path)
+    out: dict[str, Any] = {**evaluation.metrics, "recipe": recipe, "seed": cfg.seed,
+                           "episodes": cfg.eval_episodes,
+                           "wall_seconds": time.perf_counter() - start}
+    if video is not None:
+        out["video"] = str(video)
+        out["video_frames"] = write_video(video, evaluation, every=args.video_every)
+    write_json(run_dir / "evaluation.json", out)
+    print(json.dumps(out, indent=2, sort_keys=True))
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,170 @@
+"""torchrl_hrl.saved_policy: the self-describing policy file and the way back to a TorchRL policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_hrl.envs import PointNavEnv
+from torchrl_hrl.experiment import save_checkpoint
+from torchrl_hrl.hiro import GoalSpace, TD3Settings, make_hiro
+from torchrl_hrl.saved_policy import (
+    hiro_export,
+    load_policy,
+    policy_env,
+    policy_info,
+    save_policy,
+    spec_from_dict,
+    spec_to_dict,
+)
+
+
+def hiro_agent(num_envs=2, **kwargs):
+    base = PointNavEnv(batch_size=[num_envs])
+    agent = make_hiro(base.full_observation_spec, base.full_action_spec,
+                      GoalSpace(dims=[0, 1], low=[-5, -5], high=[5, 5]), c=3,
+                      high_keys=("observation", "target"), td3=TD3Settings(num_cells=(8, 8)), **kwargs)
+    return agent, base
+
+
+def export_to(path, agent, base, **kwargs):
+    export = hiro_export(agent, base.full_observation_spec, base.full_action_spec, **kwargs)
+    return save_policy(path, export.policy, builder=export.builder,
+                       builder_kwargs=export.builder_kwargs, env_info=export.env_info,
+                       recipe="hiro_point", config={"seed": 3, "num_cells": (8, 8)})
+
+
+@pytest.fixture
+def saved(tmp_path):
+    torch.manual_seed(0)
+    agent, base = hiro_agent()
+    return export_to(tmp_path / "policy.pt", agent, base), agent
+
+
+def test_loaded_policy_acts_like_the_trained_one(saved):
+    path, agent = saved
+    env = policy_env(path, PointNavEnv(batch_size=[5]))  # another batch size than in training
+    policy = load_policy(path, env)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        want = agent.policy(td.clone())
+    got = policy(td.clone())
+    torch.testing.assert_close(got["action"], want["action"], rtol=0, atol=0)
+    torch.testing.assert_close(got["goal"], want["goal"], rtol=0, atol=0)
+    # The goal is kept between refreshes: the acting state lives in the env's transforms.
+    rollout = env.rollout(7, policy)
+    refreshed = rollout["goal_refreshed"].squeeze(-1)
+    assert refreshed[:, [0, 3, 6]].all() and not refreshed[:, [1, 2, 4, 5]].any()
+
+
+def test_loaded_policy_is_deterministic_unless_asked(saved):
+    path, _ = saved
+    env = policy_env(path, PointNavEnv(batch_size=[4]))
+    td = env.reset()
+    greedy = load_policy(path, env)
+    # TorchRL's default exploration type is RANDOM: the wrapper turns it off.
+    assert torch.equal(greedy(td.clone())["action"], greedy(td.clone())["action"])
+    noisy = load_policy(path, env, deterministic=False)
+    torch.manual_seed(1)
+    assert not torch.equal(noisy(td.clone())["action"], greedy(td.clone())["action"])
+
+
+def test_the_file_holds_json_facts_and_tensors(saved):
+    path, _ = saved
+    data = torch.load(path, weights_only=True)
+    assert data["format_version"] == 1 and data["builder"] == "hiro" and data["recipe"] == "hiro_point"
+    assert all(isinstance(v, torch.Tensor) for v in data["policy"].values())
+    info = policy_info(path)
+    assert info["config"] == {"seed": 3, "num_cells": (8, 8)}
+    assert info["builder_kwargs"]["c"] == 3 and info["builder_kwargs"]["num_cells"] == (8, 8)
+    assert info["builder_kwargs"]["high_keys"] == ("observation", "target")
+
+
+def test_an_env_with_other_specs_is_refused(saved):
+    path, _ = saved
+    with pytest.raises(ValueError, match=r"observation_spec\['observation'\] differs"):
+        load_policy(path, PointNavEnv(batch_size=[2], arena=5.0))
+    with pytest.raises(ValueError, match=r"observation_spec\['observation'\] differs"):
+        policy_env(path, PointNavEnv(batch_size=[2], arena=5.0))
+
+
+def test_an_env_without_the_policy_transforms_is_refused(saved):
+    path, _ = saved
+    with pytest.raises(ValueError, match=r"holds no \['step_count', 'goal'\].*policy_env"):
+        load_policy(path, PointNavEnv(batch_size=[2]))
+
+
+def test_bad_files_are_refused(tmp_path, saved):
+    with pytest.raises(FileNotFoundError, match="no saved policy"):
+        load_policy(tmp_path / "nothing.pt")
+    legacy = tmp_path / "legacy.pt"
+    save_checkpoint(legacy, {"policy": saved[1].policy.state_dict()})
+    with pytest.raises(ValueError, match="not a saved torchrl_hrl policy"):
+        load_policy(legacy)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="cannot be read"):
+        policy_info(garbage)
+
+
+def test_bad_arguments_fail_before_anything_is_written(tmp_path):
+    agent, base = hiro_agent()
+    export = hiro_export(agent, base.full_observation_spec, base.full_action_spec)
+    path = tmp_path / "policy.pt"
+    common = dict(builder_kwargs=export.builder_kwargs, env_info=export.env_info)
+    with pytest.raises(ValueError, match="builder must be one of .*'hiro'"):
+        save_policy(path, agent.policy, builder="hiro2", **common)
+    with pytest.raises(TypeError, match=r"config\['device'\] must be JSON-able"):
+        save_policy(path, agent.policy, builder="hiro", config={"device": torch.device("cpu")}, **common)
+    with pytest.raises(ValueError, match="env_info must hold the task env's action_spec"):
+        save_policy(path, agent.policy, builder="hiro", builder_kwargs=export.builder_kwargs,
+                    env_info={"observation_spec": base.full_observation_spec})
+    other, _ = hiro_agent(low_observation_dims=[1])  # other first-layer shapes than the kwargs say
+    with pytest.raises(ValueError, match="does not rebuild the policy"):
+        save_policy(path, other.policy, builder="hiro", **common)
+    assert not path.exists()
+
+
+SPECS = st.sampled_from(["bounded", "unbounded", "categorical", "onehot", "binary"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(kind=SPECS, batch=st.lists(st.integers(1, 3), max_size=2), feature=st.integers(1, 4),
+       low=st.floats(-5, 0, allow_nan=False), width=st.floats(0.5, 5, allow_nan=False))
+def test_specs_round_trip(kind, batch, feature, low, width):
+    shape = (*batch, feature)
+    leaf = {
+        "bounded": lambda: Bounded(low, low + width, shape=shape),
+        "unbounded": lambda: Unbounded(shape=shape, dtype=torch.float64),
+        "categorical": lambda: Categorical(feature + 1, shape=shape, dtype=torch.int64),
+        "onehot": lambda: OneHot(feature, shape=shape),
+        "binary": lambda: Binary(shape=shape),
+    }[kind]()
+    spec = Composite(outer=Composite(leaf=leaf, shape=batch), shape=batch)
+    back = spec_from_dict(spec_to_dict(spec))
+    assert back["outer", "leaf"] == spec["outer", "leaf"]
+    assert back.shape == spec.shape and back["outer"].shape == spec["outer"].shape
+    # and one sample of the rebuilt spec is valid for the original
+    assert spec["outer", "leaf"].is_in(back["outer", "leaf"].rand())
+
+
+def test_spec_to_dict_names_what_it_cannot_write():
+    from torchrl.data import MultiOneHot
+
+    with pytest.raises(TypeError, match="got MultiOneHot"):
+        spec_to_dict(MultiOneHot([2, 3]))
+
+
+def test_policy_acts_on_a_hand_made_tensordict(saved):
+    path, agent = saved
+    policy = load_policy(path)  # no env: nothing checked, the policy still acts
+    td = TensorDict(observation=torch.zeros(2, 2), target=torch.ones(2, 2),
+                    step_count=torch.zeros(2, 1, dtype=torch.int64), batch_size=[2])
+    out = policy(td)
+    assert out["action"].shape == (2, 2) and out["goal_refreshed"].all()
+    assert (out["goal"].abs() <= 5).all()
