@@ -8,35 +8,51 @@ GoalTransition, IntrinsicReward), the hierarchical policy (GoalRefresh around a 
 high-level actor, then a noisy low-level actor), one replay buffer per level (the high one
 relabels goals with OffPolicyGoalCorrection on every sample), the SegmentBuilder that turns
 collected frames into high-level transitions, and one OffPolicyUpdater (TD3Loss by default) per
-level. It returns a :class:`HIRO`; the caller builds the envs (``HIRO.wrap_env`` or
-``HIRO.make_transforms``), so that one env factory serves training, workers and evaluation.
+level. Either level's actor may instead be stochastic (``"tanh_normal"``), for losses that
+need a distribution such as SACLoss (:func:`sac_loss_factory`). It returns a :class:`HIRO`; the
+caller builds the envs (``HIRO.wrap_env`` or ``HIRO.make_transforms``), so that one env factory
+serves training, workers and evaluation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
+from torch import nn
 from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, EnvBase, StepCounter, TransformedEnv
-from torchrl.modules import AdditiveGaussianModule
-from torchrl.objectives import LossModule, TD3Loss
+from torchrl.modules import AdditiveGaussianModule, ProbabilisticActor, TanhNormal
+from torchrl.objectives import LossModule, SACLoss, TD3Loss
 
 from torchrl_hrl._checks import check_goal_dims, check_key, check_positive_int
 from torchrl_hrl.data import SegmentBuilder
 from torchrl_hrl.experiment import load_replay_buffer_state, replay_buffer_state
 from torchrl_hrl.modules import GoalRefresh, make_goal_exploration
-from torchrl_hrl.modules.networks import group_of, in_group, make_actor, make_critic, spec_bounds
+from torchrl_hrl.modules.networks import (
+    BoundedMLP,
+    group_of,
+    in_group,
+    make_actor,
+    make_critic,
+    spec_bounds,
+)
 from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
 from torchrl_hrl.transforms import GoalTransition, IntrinsicReward, OffPolicyGoalCorrection
 
 LossFactory = Callable[[TensorDictModule, TensorDictModule, Bounded], LossModule]
+ActorKind = Literal["deterministic", "tanh_normal"]
+#: What a level's actor may be: a network squashed into the action box (TD3, DDPG), or a
+#: TanhNormal distribution over the box (SAC and the other losses that read a log-probability).
+ACTOR_KINDS: tuple[str, ...] = ("deterministic", "tanh_normal")
 
 
 @dataclass(frozen=True)
@@ -85,6 +101,10 @@ class GoalSpace:
 class TD3Settings:
     """TD3's settings, shared by both levels (defaults: HIRO's).
 
+    A level trained with another loss (``make_hiro(low_loss=...)``) uses the networks',
+    optimisers', discount, target-update and replay settings too; ``policy_noise`` and
+    ``noise_clip`` belong to the default TD3 loss alone.
+
     Args:
         num_cells: hidden sizes of every actor and critic (HIRO: 300-300).
         actor_lr / critic_lr: Adam learning rates.
@@ -130,6 +150,102 @@ def td3_loss_factory(policy_noise: float = 0.2, noise_clip: float = 0.5) -> Loss
                        noise_clip=noise_clip, loss_function="smooth_l1")
 
     return build
+
+
+def sac_loss_factory(alpha_init: float = 1.0, target_entropy: float | None = None) -> LossFactory:
+    """TorchRL's SACLoss (two Q-nets, no state-value net, Huber critic loss, learned alpha).
+
+    Its level needs a stochastic actor: pass ``low_actor_kind="tanh_normal"`` (or
+    ``high_actor_kind``) to :func:`make_hiro`.
+
+    Args:
+        alpha_init (float): the entropy coefficient's start value.
+        target_entropy (float, optional): the entropy alpha is tuned towards; ``None``: minus
+            the action dim, per action vector (also per agent for grouped actions).
+
+    Examples:
+        >>> from torchrl_hrl.envs import PointNavEnv
+        >>> base = PointNavEnv(batch_size=[2])
+        >>> agent = make_hiro(base.full_observation_spec, base.full_action_spec,
+        ...                   GoalSpace(dims=[0, 1], low=[-5, -5], high=[5, 5]), c=5,
+        ...                   high_keys=("observation", "target"),
+        ...                   td3=TD3Settings(num_cells=(16,), batch_size=8),
+        ...                   low_actor_kind="tanh_normal", low_loss=sac_loss_factory(0.1))
+        >>> type(agent.low_updater.loss).__name__
+        'SACLoss'
+    """
+
+    def build(actor, critic, spec):
+        entropy = -float(spec.shape[-1]) if target_entropy is None else float(target_entropy)
+        return SACLoss(actor, critic, action_spec=spec, alpha_init=alpha_init,
+                       target_entropy=entropy, loss_function="smooth_l1")
+
+    return build
+
+
+class _LocScale(nn.Module):
+    """A :class:`BoundedMLP` whose output is split into a location and a positive scale."""
+
+    def __init__(self, net: BoundedMLP):
+        super().__init__()
+        self.net = net
+        self.split = NormalParamExtractor()
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.split(self.net(*inputs))
+
+
+def _make_level_actor(kind: str, in_keys: Sequence[NestedKey], out_key: NestedKey,
+                      spec: Bounded, in_features: int, *, num_cells: Sequence[int],
+                      observation_dims: Sequence[int] | None = None) -> TensorDictModule:
+    """A level's actor ``in_keys -> out_key`` inside ``spec``'s box (one env element's spec).
+
+    ``"tanh_normal"`` writes ``loc`` and ``scale`` beside ``out_key`` too; it samples under
+    ``ExplorationType.RANDOM`` (collectors) and gives its deterministic sample otherwise.
+    """
+    if kind == "deterministic":
+        return make_actor(in_keys, out_key, spec, in_features, num_cells=num_cells,
+                          observation_dims=observation_dims, batch_dims=0)
+    low, high = spec_bounds(spec, batch_dims=0)
+    group = group_of([out_key])
+    loc_key, scale_key = in_group(group, "loc"), in_group(group, "scale")
+    net = BoundedMLP(in_features, 2 * low.shape[-1], num_cells=num_cells,
+                     observation_dims=observation_dims)
+    module = TensorDictModule(_LocScale(net), in_keys=list(in_keys), out_keys=[loc_key, scale_key])
+    return ProbabilisticActor(module, in_keys={"loc": loc_key, "scale": scale_key},
+                              out_keys=[out_key], spec=spec, distribution_class=TanhNormal,
+                              distribution_kwargs={"low": low, "high": high})
+
+
+def _check_actor_kind(kind: str, name: str) -> str:
+    if kind not in ACTOR_KINDS:
+        raise ValueError(f"{name} must be one of {ACTOR_KINDS}, got {kind!r}")
+    return kind
+
+
+def _build_loss(factory: LossFactory, actor: TensorDictModule, critic: TensorDictModule,
+                spec: Bounded, kind: str, level: str) -> LossModule:
+    """``factory(actor, critic, spec)``, refusing a loss that needs a distribution on a
+    deterministic actor. Such losses (SAC, REDQ, CrossQ, IQL, CQL read a log-probability) fail
+    inside TorchRL, in their constructor or at their first call; say what to change instead."""
+    hint = f"pass {level}_actor_kind='tanh_normal' if it needs the actor's distribution"
+    try:
+        loss = factory(actor, critic, spec)
+    except Exception as err:
+        if kind != "deterministic":
+            raise
+        raise ValueError(
+            f"the {level} level's loss factory failed on the deterministic actor make_hiro "
+            f"built ({type(err).__name__}: {err}); {hint}"
+        ) from err
+    # "log_prob" (SAC, CrossQ, CQL, IQL) or "sample_log_prob" (REDQ) among its keys.
+    reads_log_prob = any(f.name.endswith("log_prob") for f in dataclasses.fields(loss.tensor_keys))
+    if reads_log_prob and kind == "deterministic":
+        raise ValueError(
+            f"the {level} level's loss {type(loss).__name__} reads the actor's log-probability, "
+            f"but {level}_actor_kind is 'deterministic': pass {level}_actor_kind='tanh_normal'"
+        )
+    return loss
 
 
 def hiro_transforms(goal_dims: Sequence[int], *, intrinsic_scale: float = 1.0,
@@ -197,11 +313,13 @@ class HIRO:
     """
 
     #: The hierarchical exploration policy, GoalRefresh(noisy high actor) then the noisy low
-    #: actor; deterministic under ``set_exploration_type(ExplorationType.DETERMINISTIC)``.
+    #: actor (a ``"tanh_normal"`` actor samples instead of getting noise); deterministic under
+    #: ``set_exploration_type(ExplorationType.DETERMINISTIC)``.
     policy: TensorDictSequential
-    #: The deterministic low-level actor ``(observation, goal) -> action``.
+    #: The low-level actor ``(observation, goal) -> action`` (a ProbabilisticActor for
+    #: ``"tanh_normal"``; the goal correction scores its deterministic action).
     low_actor: TensorDictModule
-    #: The deterministic high-level actor ``high_keys -> goal``.
+    #: The high-level actor ``high_keys -> goal`` (a ProbabilisticActor for ``"tanh_normal"``).
     high_actor: TensorDictModule
     #: Optimiser step of the low level's loss (reads the intrinsic reward).
     low_updater: OffPolicyUpdater
@@ -232,6 +350,9 @@ class HIRO:
     #: The group of the low level's per-agent entries (``()``: flat data); the env's shared
     #: ``("next", "done")`` / ``"terminated"`` are copied into it for the low level's loss.
     low_group: tuple[str, ...] = ()
+    #: Each level's actor kind (one of :data:`ACTOR_KINDS`), what a rebuilt copy needs.
+    low_actor_kind: str = "deterministic"
+    high_actor_kind: str = "deterministic"
 
     def wrap_env(self, env: EnvBase) -> TransformedEnv:
         """``env`` with HIRO's transforms (training, evaluation)."""
@@ -332,6 +453,8 @@ def make_hiro(
     correction: bool = True,
     low_loss: LossFactory | None = None,
     high_loss: LossFactory | None = None,
+    low_actor_kind: ActorKind = "deterministic",
+    high_actor_kind: ActorKind = "deterministic",
     observation_key: NestedKey = "observation",
     goal_key: NestedKey = "goal",
     action_key: NestedKey = "action",
@@ -355,7 +478,8 @@ def make_hiro(
             (``None``: all). HIRO hides x, y.
         td3 (TD3Settings): networks, optimisers, replay and TD3's settings, shared by both levels.
         low_sigma / high_sigma (float or sequence of float): std of the Gaussian exploration
-            noise, raw units (scalar or per dim).
+            noise, raw units (scalar or per dim); unused at a ``"tanh_normal"`` level, which
+            explores by sampling.
         high_reward_scale (float): the high level's reward is this times the segment's summed
             env reward.
         intrinsic_scale (float): the low level's reward is ``-intrinsic_scale * ||s + g - s'||``.
@@ -365,7 +489,12 @@ def make_hiro(
         low_loss / high_loss: factories ``(actor, critic, action_spec) -> LossModule``;
             default :func:`td3_loss_factory` with ``td3``'s target noise. Any TorchRL
             actor-critic loss whose inputs match works, for example ``lambda a, q, spec:
-            DDPGLoss(a, q)``; the low level's must accept a ``reward`` key.
+            DDPGLoss(a, q)`` or, with a ``"tanh_normal"`` actor, :func:`sac_loss_factory`;
+            the low level's must accept a ``reward`` key. The updaters use ``td3``'s learning
+            rates, ``tau`` and ``policy_delay`` whatever the loss.
+        low_actor_kind / high_actor_kind (str): ``"deterministic"`` (a network squashed into
+            the box, for TD3 and DDPG) or ``"tanh_normal"`` (a TanhNormal distribution over the
+            box, for losses that read a log-probability: SACLoss, REDQLoss, ...).
         observation_key / goal_key / action_key (NestedKey): the low level's entries.
         reward_key (NestedKey): the env's reward (``env.reward_key``), summed into the high
             level's reward.
@@ -379,9 +508,10 @@ def make_hiro(
     group) and the high level on one segment per agent.
 
     Raises:
-        ValueError: for a goal dim outside the observation, a missing key, a loss that has no
-            ``reward`` key to point at the level's reward, or the goal correction with action
-            bounds that differ per agent.
+        ValueError: for a goal dim outside the observation, a missing key, an unknown actor
+            kind, a loss that has no ``reward`` key to point at the level's reward, a loss that
+            reads a log-probability on a deterministic actor, or the goal correction with
+            action bounds that differ per agent.
         TypeError: if a spec is not a Composite, ``goal`` not a GoalSpace or ``td3`` not a
             TD3Settings.
 
@@ -409,6 +539,8 @@ def make_hiro(
     if not isinstance(td3, TD3Settings):
         raise TypeError(f"td3 must be a TD3Settings, got {type(td3).__name__}")
     c = check_positive_int(c, "c")
+    low_actor_kind = _check_actor_kind(low_actor_kind, "low_actor_kind")
+    high_actor_kind = _check_actor_kind(high_actor_kind, "high_actor_kind")
     observation_key = check_key(observation_key, "observation_key")
     goal_key = check_key(goal_key, "goal_key")
     action_key = check_key(action_key, "action_key")
@@ -445,35 +577,40 @@ def make_hiro(
 
     cells = td3.num_cells
     low_in = len(low_observation_dims) if low_observation_dims is not None else obs_dim
-    # batch_dims=0: both specs are already those of one env element (per agent for groups).
-    low_actor = make_actor([observation_key, goal_key], action_key, low_action_spec,
-                           low_in + goal_dim, num_cells=cells,
-                           observation_dims=low_observation_dims, batch_dims=0).to(device)
+    # Both specs are already those of one env element (per agent for groups).
+    low_actor = _make_level_actor(low_actor_kind, [observation_key, goal_key], action_key,
+                                  low_action_spec, low_in + goal_dim, num_cells=cells,
+                                  observation_dims=low_observation_dims).to(device)
     low_critic = make_critic([observation_key, goal_key, action_key], low_in + goal_dim + act_dim,
                              num_cells=cells, observation_dims=low_observation_dims).to(device)
-    high_actor = make_actor(high_keys, goal_key, goal_spec, high_in, num_cells=cells,
-                            batch_dims=0).to(device)
+    high_actor = _make_level_actor(high_actor_kind, high_keys, goal_key, goal_spec, high_in,
+                                   num_cells=cells).to(device)
     high_critic = make_critic([*high_keys, goal_key], high_in + goal_dim,
                               num_cells=cells).to(device)
 
     default_loss = td3_loss_factory(td3.policy_noise, td3.noise_clip)
-    low_loss_module = (low_loss or default_loss)(low_actor, low_critic, low_action_spec)
+    low_loss_module = _build_loss(low_loss or default_loss, low_actor, low_critic,
+                                  low_action_spec, low_actor_kind, "low")
     _point_loss_at(low_loss_module, "low", reward=intrinsic_key, action=action_key,
                    value=low_critic.out_keys[0], done=low_done_key, terminated=low_terminated_key)
-    high_loss_module = (high_loss or default_loss)(high_actor, high_critic, goal_spec)
+    high_loss_module = _build_loss(high_loss or default_loss, high_actor, high_critic, goal_spec,
+                                   high_actor_kind, "high")
     _point_loss_at(high_loss_module, "high", reward=reward_key, action=goal_key,
                    value=high_critic.out_keys[0])
     updater_kwargs = dict(actor_lr=td3.actor_lr, critic_lr=td3.critic_lr, gamma=td3.gamma,
                           tau=td3.tau, policy_delay=td3.policy_delay, compile=td3.compile)
 
-    low_sigma_t = torch.as_tensor(low_sigma, dtype=torch.float32).expand(act_dim).clone()
-    policy = TensorDictSequential(
-        GoalRefresh(make_goal_exploration(high_actor, goal_spec, high_sigma, goal_key=goal_key), c,
-                    goal_key=goal_key),
-        low_actor,
-        AdditiveGaussianModule(spec=low_action_spec, sigma_init=1.0, sigma_end=1.0,
-                               std=low_sigma_t.tolist(), action_key=action_key, device=device),
-    )
+    # A stochastic actor explores by sampling; a deterministic one gets Gaussian noise.
+    high_policy = high_actor
+    if high_actor_kind == "deterministic":
+        high_policy = make_goal_exploration(high_actor, goal_spec, high_sigma, goal_key=goal_key)
+    low_policy = [low_actor]
+    if low_actor_kind == "deterministic":
+        low_sigma_t = torch.as_tensor(low_sigma, dtype=torch.float32).expand(act_dim).clone()
+        low_policy.append(AdditiveGaussianModule(spec=low_action_spec, sigma_init=1.0,
+                                                 sigma_end=1.0, std=low_sigma_t.tolist(),
+                                                 action_key=action_key, device=device))
+    policy = TensorDictSequential(GoalRefresh(high_policy, c, goal_key=goal_key), *low_policy)
 
     correction_transform = None
     if correction:
@@ -515,7 +652,10 @@ def make_hiro(
         batch_size=td3.batch_size,
         correction_index_key=getattr(correction_transform, "index_key", None),
         low_group=low_group,
+        low_actor_kind=low_actor_kind,
+        high_actor_kind=high_actor_kind,
     )
 
 
-__all__ = ["HIRO", "GoalSpace", "TD3Settings", "hiro_transforms", "make_hiro", "td3_loss_factory"]
+__all__ = ["ACTOR_KINDS", "HIRO", "GoalSpace", "TD3Settings", "hiro_transforms", "make_hiro",
+           "sac_loss_factory", "td3_loss_factory"]

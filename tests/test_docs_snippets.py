@@ -1,0 +1,30 @@
+"""The Python snippets of the docs' usage sections run as written, without FutureWarnings."""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def usage_snippets(page: str) -> list[str]:
+    """The ```python blocks of ``page``'s "## Usage" section, in order."""
+    text = (DOCS / page).read_text()
+    section = text.split("\n## Usage\n", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"^```python\n(.*?)^```", section, flags=re.S | re.M)
+
+
+def test_hiro_usage_snippets_run_without_future_warnings():
+    snippets = usage_snippets("hiro.md")
+    assert len(snippets) == 2
+    namespace: dict = {}
+    with warnings.catch_warnings():
+        # TorchRL announces its default changes with FutureWarning: the snippets must pass
+        # every such setting explicitly.
+        warnings.simplefilter("error", FutureWarning)
+        exec(compile(snippets[0], "docs/hiro.md: training snippet", "exec"), namespace)
+        assert {"train/low_loss_qvalue", "train/high_loss_qvalue"} <= set(namespace["metrics"])
+        exec(compile(snippets[1], "docs/hiro.md: SAC snippet", "exec"), namespace)
+    assert {"train/low_loss_alpha", "train/high_loss_alpha"} <= set(namespace["metrics"])
