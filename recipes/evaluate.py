@@ -100,7 +100,8 @@ def evaluate_hiro_point(module: ModuleType, cfg, path: Path) -> Evaluation:
 
         positions = torch.cat([ep["observation"][:1], ep["next", "observation"][:t]])
         plot_topdown(png, positions=positions, subgoals=_subgoals(ep[: t + 1]), target=cfg.eval_target,
-                     walls=arena.walls, success_radius=arena.success_radius, title=f"step {t}")
+                     walls=arena.walls, success_radius=arena.success_radius, title=f"step {t}",
+                     bounds=(arena.bounds_low.tolist(), arena.bounds_high.tolist()))
 
     return Evaluation(metrics, episode.cpu(), draw)
 

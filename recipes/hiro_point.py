@@ -197,6 +197,7 @@ def main(cfg: Config) -> dict:
                      positions=torch.cat([ep["observation"][:1], ep["next", "observation"]]),
                      subgoals=(ep["observation"] + ep["goal"])[ep["goal_refreshed"].squeeze(-1)],
                      target=cfg.eval_target, walls=env.walls, success_radius=env.success_radius,
+                     bounds=(env.bounds_low.tolist(), env.bounds_high.tolist()),
                      title="deterministic evaluation episode")
     return run.finish({**state.eval_metrics, "frames": state.frames,
                        "wall_seconds": state.wall_seconds,

@@ -168,3 +168,29 @@ def test_policy_acts_on_a_hand_made_tensordict(saved):
     out = policy(td)
     assert out["action"].shape == (2, 2) and out["goal_refreshed"].all()
     assert (out["goal"].abs() <= 5).all()
+
+
+def test_saving_leaves_the_random_number_stream_alone(tmp_path):
+    """policy.pt is written with every checkpoint: its check build must not change the run."""
+    torch.manual_seed(0)
+    agent, base = hiro_agent()
+    before = torch.get_rng_state()
+    export_to(tmp_path / "policy.pt", agent, base)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+@pytest.mark.parametrize("low_kind", ["deterministic", "tanh_normal"])
+def test_stochastic_actors_round_trip(tmp_path, low_kind):
+    from torchrl_hrl.hiro import sac_loss_factory
+
+    torch.manual_seed(0)
+    loss = sac_loss_factory(0.1) if low_kind == "tanh_normal" else None
+    agent, base = hiro_agent(low_actor_kind=low_kind, high_actor_kind="tanh_normal",
+                             low_loss=loss, high_loss=sac_loss_factory(0.1))
+    path = export_to(tmp_path / "policy.pt", agent, base)
+    env = policy_env(path, PointNavEnv(batch_size=[2]))
+    policy = load_policy(path, env)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        expected = agent.policy(td.clone())
+    torch.testing.assert_close(policy(td.clone())["action"], expected["action"])

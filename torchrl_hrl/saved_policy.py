@@ -30,6 +30,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor
 
 __all__ = [
     "FORMAT_VERSION",
@@ -223,6 +224,12 @@ class PolicyExport:
     recipe: str | None = None
 
 
+def _action_key(actor: torch.nn.Module):
+    """The key an actor writes its action to (a ProbabilisticActor writes loc and scale first)."""
+    keys = list(actor.out_keys)
+    return keys[-1] if isinstance(actor, ProbabilisticActor) else keys[0]
+
+
 def hiro_export(agent, observation_spec: Composite, action_spec: Composite, *,
                 low_sigma: float = 1.0, high_sigma: float = 1.0,
                 recipe: str | None = None) -> PolicyExport:
@@ -233,7 +240,8 @@ def hiro_export(agent, observation_spec: Composite, action_spec: Composite, *,
     policy is loaded with ``deterministic=False``).
     """
     transforms = agent.make_transforms
-    low_net = agent.low_actor.module
+    # The network inside the actor, deterministic or a ProbabilisticActor's loc-scale net.
+    low_net = next(m for m in agent.low_actor.modules() if hasattr(m, "observation_dims"))
     linears = [m for m in low_net.modules() if isinstance(m, torch.nn.Linear)]
     dims = low_net.observation_dims
     kwargs = dict(observation_spec=observation_spec, action_spec=action_spec,
@@ -245,7 +253,8 @@ def hiro_export(agent, observation_spec: Composite, action_spec: Composite, *,
                   low_sigma=low_sigma, high_sigma=high_sigma,
                   intrinsic_scale=transforms.keywords["intrinsic_scale"],
                   observation_key=transforms.keywords["observation_key"],
-                  goal_key=transforms.keywords["goal_key"], action_key=agent.low_actor.out_keys[0])
+                  goal_key=transforms.keywords["goal_key"], action_key=_action_key(agent.low_actor),
+                  low_actor_kind=agent.low_actor_kind, high_actor_kind=agent.high_actor_kind)
     return PolicyExport(agent.policy, "hiro", kwargs,
                         {"observation_spec": observation_spec, "action_spec": action_spec},
                         recipe=recipe)
@@ -309,7 +318,11 @@ def save_policy(path: str | Path, policy: torch.nn.Module, *, builder: str,
             "recipe": recipe, "config": _encode(dict(config or {}), "config")}
     json.dumps(meta)  # the decoder's promise: only JSON goes into the file
     state = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
-    rebuilt = build(device=torch.device("cpu"), **_decode(meta["builder_kwargs"], torch.device("cpu")))
+    # The check build initialises networks: it must not move the caller's RNG, or saving a
+    # policy with a checkpoint would change the rest of a training run.
+    with torch.random.fork_rng(devices=[]):
+        rebuilt = build(device=torch.device("cpu"),
+                        **_decode(meta["builder_kwargs"], torch.device("cpu")))
     _check_same_parameters(rebuilt.policy.state_dict(), state, builder)
     from torchrl_hrl.experiment import save_checkpoint
 
