@@ -51,18 +51,12 @@ from torchrl.envs import EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 
-from torchrl_hrl.envs.ant import ANT_OBS_DIM, AntEnv, ant_mjcf
+from torchrl_hrl.envs.ant import ANT_GOAL_SPACES, ANT_OBS_DIM, AntEnv, ant_mjcf
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.modules import GoalRefresh
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
-
-#: HIRO's goal spaces (recipes/hiro_ant.py's --goal-space): dims and the box bound per dim.
-GOAL_SPACES = {
-    "full": (list(range(15)), [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4),
-    "xy": ([0, 1], [10.0, 10.0]),
-}
 
 
 @dataclass
@@ -168,7 +162,7 @@ def make_env(cfg: Config, agent: HIRO) -> EnvBase:
 def build_agent(cfg: Config, device: torch.device | str = "cpu") -> HIRO:
     """HIRO's low level as recipes/hiro_ant.py builds it (the high level is never trained)."""
     probe = GymWrapper(FloorAnt(max_episode_steps=cfg.max_episode_steps))
-    dims, bound = GOAL_SPACES[cfg.goal_space]
+    dims, bound = ANT_GOAL_SPACES[cfg.goal_space]
     agent = make_hiro(
         probe.full_observation_spec, probe.full_action_spec,
         GoalSpace(dims=dims, low=[-b for b in bound], high=bound), c=cfg.c,
@@ -179,7 +173,7 @@ def build_agent(cfg: Config, device: torch.device | str = "cpu") -> HIRO:
 
 
 def goal_module(cfg: Config, generator: torch.Generator | None = None) -> TensorDictModule:
-    dims, _ = GOAL_SPACES[cfg.goal_space]
+    dims, _ = ANT_GOAL_SPACES[cfg.goal_space]
     return TensorDictModule(RingGoal(len(dims), (cfg.goal_min, cfg.goal_max), generator),
                             ["observation"], ["goal"])
 

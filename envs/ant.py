@@ -54,6 +54,14 @@ ANT_NV = 14
 ANT_OBS_DIM = ANT_NQ + ANT_NV + 1
 #: Scale of the time feature appended to the observation.
 TIME_SCALE = 0.001
+#: HIRO's relative-goal spaces on the Ant: observation dims and the box bound per dim (the box is
+#: [-bound, bound]). "full" is the paper's, qpos[:15]: x, y, z, the torso quaternion, then
+#: (hip, ankle) for each of the four legs. "xy" is the authors' code's x-y configuration: the
+#: torso's x and y within +-10.
+ANT_GOAL_SPACES = {
+    "full": (list(range(ANT_NQ)), [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4),
+    "xy": ([0, 1], [10.0, 10.0]),
+}
 
 # Contact bits (see the module docstring).
 ANT_CONTACT = 'contype="1" conaffinity="0"'

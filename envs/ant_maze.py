@@ -52,19 +52,15 @@ from torchrl_hrl.envs.ant import (
     box_geom_xml,
     static_box_xml,
 )
+from torchrl_hrl.envs.point_nav import U_MAZE
 
 #: Cell width (HIRO's maze size scaling) and wall height (0.5 of a cell).
 CELL = 8.0
 WALL_HEIGHT = 0.5 * CELL
 
-#: HIRO's layouts (rows along +y, columns along +x; see the module docstring).
-ANT_MAZE_LAYOUT: tuple[tuple, ...] = (
-    (1, 1, 1, 1, 1),
-    (1, "r", 0, 0, 1),
-    (1, 1, 1, 0, 1),
-    (1, 0, 0, 0, 1),
-    (1, 1, 1, 1, 1),
-)
+#: HIRO's layouts (rows along +y, columns along +x; see the module docstring). The U-shaped
+#: maze is the one PointNavEnv walks with small cells.
+ANT_MAZE_LAYOUT: tuple[tuple, ...] = U_MAZE
 ANT_PUSH_LAYOUT: tuple[tuple, ...] = (
     (1, 1, 1, 1, 1),
     (1, 0, "r", 1, 1),

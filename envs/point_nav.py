@@ -20,7 +20,8 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+
+from torchrl_hrl._batched_env import BatchedTorchEnv
 
 #: HIRO's AntMaze layout (1 = wall, "r" = start), used here with small cells.
 U_MAZE: tuple[tuple, ...] = (
@@ -52,7 +53,7 @@ def maze_walls(layout: Sequence[Sequence], cell: float) -> torch.Tensor:
     return torch.tensor(rects, dtype=torch.float32).reshape(-1, 4)
 
 
-class PointNavEnv(EnvBase):
+class PointNavEnv(BatchedTorchEnv):
     """Point-mass navigation to a far target, batched over ``batch_size`` envs.
 
     Args:
@@ -97,7 +98,7 @@ class PointNavEnv(EnvBase):
         start_noise: float = 0.1,
         device: str | torch.device = "cpu",
     ):
-        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        super().__init__(batch_size, device)
         if max_steps <= 0:
             raise ValueError(f"max_steps must be a positive int, got {max_steps}")
         if max_speed <= 0:
@@ -143,21 +144,12 @@ class PointNavEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*bs, 2), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
-        flag = Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device)
-        self.full_done_spec = Composite(
-            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=bs
-        )
         self._position = torch.zeros(*bs, 2, device=self.device)
         self._target = torch.zeros(*bs, 2, device=self.device)
         self._steps = torch.zeros(bs, dtype=torch.long, device=self.device)
-        self._generator = torch.Generator(device=self.device)
-        self._generator.manual_seed(0)
 
     def _rand(self, *shape) -> torch.Tensor:
         return torch.rand(shape, generator=self._generator, device=self.device)
-
-    def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(seed) if seed is not None else 0)
 
     def _in_wall(self, pos: torch.Tensor) -> torch.Tensor:
         if self.walls.numel() == 0:
@@ -169,27 +161,18 @@ class PointNavEnv(EnvBase):
     def _observe(self, reward: torch.Tensor | None = None) -> TensorDict:
         distance = (self._position - self._target).norm(dim=-1, keepdim=True)
         truncated = (self._steps >= self.max_steps).unsqueeze(-1)
-        out = TensorDict(
+        return self._output(
+            torch.zeros_like(truncated),
+            truncated,
+            reward,
             observation=self._position.clone(),
             target=self._target.clone(),
             success=distance < self.success_radius,
-            done=truncated.clone(),
-            terminated=torch.zeros_like(truncated),
-            truncated=truncated,
-            batch_size=self.batch_size,
-            device=self.device,
         )
-        if reward is not None:
-            out["reward"] = reward
-        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         bs = self.batch_size
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None:
-            mask = torch.ones(bs, dtype=torch.bool, device=self.device)
-        else:
-            mask = mask.reshape(bs)
+        mask = self._reset_mask(tensordict)
         start = (2 * self._rand(*bs, 2) - 1) * self.start_noise
         if self.fixed_target is not None:
             target = self.fixed_target.expand(*bs, 2)

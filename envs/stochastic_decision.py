@@ -30,7 +30,8 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, OneHot, Unbounded
-from torchrl.envs import EnvBase
+
+from torchrl_hrl._batched_env import BatchedTorchEnv
 
 __all__ = ["LEFT", "RIGHT", "StochasticDecisionEnv", "optimal_expected_reward"]
 
@@ -115,7 +116,7 @@ def optimal_expected_reward(
     return float(v[0, start - 1])
 
 
-class StochasticDecisionEnv(EnvBase):
+class StochasticDecisionEnv(BatchedTorchEnv):
     """h-DQN's six-state stochastic decision process, batched over ``batch_size`` envs.
 
     Args:
@@ -161,7 +162,7 @@ class StochasticDecisionEnv(EnvBase):
         categorical_action_encoding: bool = False,
         device: str | torch.device = "cpu",
     ):
-        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        super().__init__(batch_size, device)
         _check_chain(num_states, start, p_right)
         if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int)
                                       or max_steps <= 0):
@@ -186,17 +187,9 @@ class StochasticDecisionEnv(EnvBase):
         else:
             self.action_spec = OneHot(2, shape=(*bs, 2), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
-        self.full_done_spec = Composite(
-            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=bs
-        )
         self._state = torch.full(bs, start - 1, dtype=torch.long, device=self.device)
         self._visited = torch.zeros(bs, dtype=torch.bool, device=self.device)
         self._steps = torch.zeros(bs, dtype=torch.long, device=self.device)
-        self._generator = torch.Generator(device=self.device)
-        self._generator.manual_seed(0)
-
-    def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(seed) if seed is not None else 0)
 
     def _observe(self, reward: torch.Tensor | None = None) -> TensorDict:
         terminated = (self._state == 0).unsqueeze(-1)
@@ -204,25 +197,16 @@ class StochasticDecisionEnv(EnvBase):
             truncated = torch.zeros_like(terminated)
         else:
             truncated = (self._steps >= self.max_steps).unsqueeze(-1) & ~terminated
-        out = TensorDict(
+        return self._output(
+            terminated,
+            truncated,
+            reward,
             observation=torch.nn.functional.one_hot(self._state, self.num_states).to(torch.float32),
             visited=self._visited.unsqueeze(-1).clone(),
-            done=terminated | truncated,
-            terminated=terminated,
-            truncated=truncated,
-            batch_size=self.batch_size,
-            device=self.device,
         )
-        if reward is not None:
-            out["reward"] = reward
-        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        else:
-            mask = mask.reshape(self.batch_size)
+        mask = self._reset_mask(tensordict)
         self._state = torch.where(mask, torch.full_like(self._state, self.start - 1), self._state)
         self._visited = self._visited & ~mask
         self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)

@@ -28,6 +28,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_hrl.envs.ant import ANT_GOAL_SPACES
 from torchrl_hrl.envs.ant_maze import plot_task
 from torchrl_hrl.envs.torchrl_factory import make_torchrl_env
 from torchrl_hrl.experiment import parse_preset_config
@@ -35,15 +36,6 @@ from torchrl_hrl.hiro import HIRO, GoalSpace, TD3Settings, make_hiro
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.saved_policy import hiro_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
-
-#: The high level's relative goals, by --goal-space: observation dims and their bound (the box is
-#: [-bound, bound]). "full" is the paper's: qpos[:15], i.e. x, y, z, the torso quaternion, then
-#: (hip, ankle) for each of the four legs. "xy" is the authors' code's x-y configuration: the
-#: torso's x and y within +-10.
-GOAL_SPACES = {
-    "full": (list(range(15)), [10.0, 10.0, 0.5, 1.0, 1.0, 1.0, 1.0] + [0.5, 0.3] * 4),
-    "xy": ([0, 1], [10.0, 10.0]),
-}
 
 
 @dataclass
@@ -121,7 +113,7 @@ def parse_config(argv: list[str]) -> Config:
 
 def goal_space(cfg: Config) -> GoalSpace:
     """The relative goals of ``--goal-space``."""
-    dims, bound = GOAL_SPACES[cfg.goal_space]
+    dims, bound = ANT_GOAL_SPACES[cfg.goal_space]
     return GoalSpace(dims=dims, low=[-b for b in bound], high=bound)
 
 

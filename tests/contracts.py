@@ -123,14 +123,18 @@ def assert_entries_equal(
         if skip(key):
             continue
         assert key in after.keys(True, True), f"{what} removed the entry {key!r}"
-        torch.testing.assert_close(
-            after.get(key),
-            before.get(key),
-            rtol=0,
-            atol=0,
-            equal_nan=True,
-            msg=lambda m, key=key: f"{what} changed the entry {key!r}: {m}",
+        assert_identical(
+            after.get(key), before.get(key), f"{what} changed the entry {key!r}", equal_nan=True
         )
+
+
+def assert_identical(
+    actual: torch.Tensor, expected: torch.Tensor, what: str, equal_nan: bool = False
+) -> None:
+    """``actual`` equals ``expected`` to the bit; a failure's message starts with ``what``."""
+    torch.testing.assert_close(
+        actual, expected, rtol=0, atol=0, equal_nan=equal_nan, msg=lambda m: f"{what}: {m}"
+    )
 
 
 def input_policy(env: EnvBase, state_keys: Sequence[NestedKey], seed: int = 0):
@@ -324,19 +328,13 @@ class CarriedStateContract(EnvTransformContract):
         before = td.clone()  # env.reset updates its input in place
         out = env.reset(td)
         for key in self.carried_keys[layout]:
-            torch.testing.assert_close(
+            assert_identical(
                 out.get(key)[1],
                 before.get(key)[1],
-                rtol=0,
-                atol=0,
-                msg=lambda m, key=key: f"partial reset changed {key!r} of the env not reset: {m}",
+                f"partial reset changed {key!r} of the env not reset",
             )
-            torch.testing.assert_close(
-                out.get(key)[0],
-                fresh.get(key)[0],
-                rtol=0,
-                atol=0,
-                msg=lambda m, key=key: f"partial reset did not reset {key!r}: {m}",
+            assert_identical(
+                out.get(key)[0], fresh.get(key)[0], f"partial reset did not reset {key!r}"
             )
             assert not torch.equal(before.get(key)[0], fresh.get(key)[0]), (
                 f"{key!r} of the env reset never left its reset value: the check would be vacuous"

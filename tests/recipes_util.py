@@ -1,4 +1,4 @@
-"""Import a recipe script as a module (recipes/ is not a package)."""
+"""What the recipe and benchmark tests share: import a script, run a recipe, read its metrics."""
 
 from __future__ import annotations
 
@@ -8,15 +8,29 @@ import subprocess
 import sys
 from pathlib import Path
 
-RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+ROOT = Path(__file__).resolve().parent.parent
+RECIPES = ROOT / "recipes"
+BENCHMARKS = ROOT / "benchmarks"
 
 
-def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+def load_script(path: Path, name: str):
+    """The script at ``path`` imported as the module ``name`` (recipes/ and benchmarks/ are not
+    packages)."""
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up while the script runs
     spec.loader.exec_module(module)
     return module
+
+
+def load_recipe(name: str):
+    """``recipes/<name>.py`` as a module."""
+    return load_script(RECIPES / f"{name}.py", f"recipe_{name}")
+
+
+def load_benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module."""
+    return load_script(BENCHMARKS / f"{name}.py", name)
 
 
 def cli_flags(overrides: dict) -> list[str]:

@@ -230,51 +230,51 @@ def block_joint_axes(env, body):
     return sorted(tuple(m.jnt_axis[j]) for j in joints)
 
 
+def block_moved_by_the_ant(env, torso_xyz, force, steps):
+    """How far the first movable block moves while, from a reset with the torso put at
+    ``torso_xyz``, the torso is pushed with ``force`` for ``steps`` steps."""
+    env.reset(seed=0)
+    place_torso(env, torso_xyz)
+    before = env.block_positions[0].copy()
+    push_torso(env, force, steps)
+    return env.block_positions[0] - before
+
+
+def push_block(env, block, force, steps):
+    """Step with zero controls while ``force`` pushes the block itself; its centre afterwards."""
+    env.data.xfrc_applied[block] = (*force, 0.0, 0.0, 0.0)
+    for _ in range(steps):
+        env.step(ZERO)
+    env.data.xfrc_applied[:] = 0
+    env.set_state()  # mj_forward: xpos of the current qpos
+    return env.data.xpos[block]
+
+
 def test_push_block_moves_in_xy_not_z():
     env = AntPushEnv()
     block = body_id(env, "block_mxy_0")
     assert block_joint_axes(env, block) == [(0, 1, 0), (1, 0, 0)]
-    env.reset(seed=0)
     # The ant pushed into the block's lower face moves it up (+y).
-    place_torso(env, (0.0, 2.6, 0.7))
-    before = env.block_positions[0].copy()
-    push_torso(env, (0.0, 10.0, 0.0), 20)
-    moved = env.block_positions[0] - before
+    moved = block_moved_by_the_ant(env, (0.0, 2.6, 0.7), (0.0, 10.0, 0.0), 20)
     assert moved[1] > 1.0 and abs(moved[0]) < 0.3
     # Pushed from the left cell, it moves right (+x).
-    env.reset(seed=0)
-    place_torso(env, (-6.6, 8.0, 0.7))
-    push_torso(env, (10.0, 0.0, 0.0), 20)
-    moved = env.block_positions[0] - before
+    moved = block_moved_by_the_ant(env, (-6.6, 8.0, 0.7), (10.0, 0.0, 0.0), 20)
     assert moved[0] > 1.0 and abs(moved[1]) < 0.3
     # A strong upward force on the block itself does not lift it.
     env.reset(seed=0)
     z0 = env.data.xpos[block, 2]
-    env.data.xfrc_applied[block] = (0.0, 0.0, 100.0, 0.0, 0.0, 0.0)
-    for _ in range(5):
-        env.step(ZERO)
-    env.set_state()  # mj_forward: xpos of the current qpos
-    assert env.data.xpos[block, 2] == pytest.approx(z0, abs=1e-9)
+    assert push_block(env, block, (0.0, 0.0, 100.0), 5)[2] == pytest.approx(z0, abs=1e-9)
 
 
 def test_fall_block_moves_in_yz_not_x_and_bridges_the_chasm():
     env = AntFallEnv()
     block = body_id(env, "block_myz_0")
     assert block_joint_axes(env, block) == [(0, 0, 1), (0, 1, 0)]
-    env.reset(seed=0)
-    place_torso(env, (8.0, 2.6, 4.7))
-    before = env.block_positions[0].copy()
-    push_torso(env, (0.0, 10.0, 0.0), 20)
-    env.set_state()
-    moved = env.data.xpos[block] - before
+    moved = block_moved_by_the_ant(env, (8.0, 2.6, 4.7), (0.0, 10.0, 0.0), 20)
     assert moved[1] > 1.5 and moved[0] == pytest.approx(0.0, abs=1e-9)
     assert abs(moved[2]) < 0.1  # still on the platform
     # A sideways force on the block itself does not move it in x.
-    env.data.xfrc_applied[block] = (100.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    env.step(ZERO)
-    env.data.xfrc_applied[:] = 0
-    env.set_state()
-    assert env.data.xpos[block, 0] == pytest.approx(8.0, abs=1e-9)
+    assert push_block(env, block, (100.0, 0.0, 0.0), 1)[0] == pytest.approx(8.0, abs=1e-9)
     # Pushed on, it reaches the chasm cell, falls in (top flush with the platform) ...
     push_torso(env, (0.0, 10.0, 0.0), 100)
     y, z = env.block_positions[0, 1:]

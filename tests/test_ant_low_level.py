@@ -2,29 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from recipes_util import rows
+from recipes_util import load_benchmark, rows
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _load_script():
-    path = ROOT / "benchmarks" / "ant_low_level.py"
-    spec = importlib.util.spec_from_file_location("ant_low_level", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the script runs
-    spec.loader.exec_module(module)
-    return module
-
-
-low_level = _load_script()
+low_level = load_benchmark("ant_low_level")
 
 
 @settings(max_examples=25, deadline=None)

@@ -3,29 +3,15 @@
 from __future__ import annotations
 
 import doctest
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from recipes_util import rows
+from recipes_util import load_benchmark, rows
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _load_script():
-    path = ROOT / "benchmarks" / "ant_walk_td3.py"
-    spec = importlib.util.spec_from_file_location("ant_walk_td3", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the script runs
-    spec.loader.exec_module(module)
-    return module
-
-
-ant_walk = _load_script()
+ant_walk = load_benchmark("ant_walk_td3")
 
 
 def run(out: Path, *flags: str) -> dict:

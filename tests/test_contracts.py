@@ -90,11 +90,27 @@ def seeded(build, seed: int = 0):
 
 
 # ================================================================ transforms
-class TestGoalTransition(CarriedStateContract, ReplayBufferTransformContract):
-    parallel_layout = "grouped"
-    state_keys = {layout: [key_in(layout, "goal")] for layout in LAYOUTS}
-    carried_keys = state_keys
+class NeedsObservation:
+    """A transform whose ``observation_key`` must name an entry of the env."""
 
+    def missing_key(self, layout):
+        return {"observation_key": "no_such_observation"}
+
+
+class ReadsGoal(NeedsObservation):
+    """A transform that reads the goal a policy writes before each step (a state entry)."""
+
+    state_keys = {layout: [key_in(layout, "goal")] for layout in LAYOUTS}
+
+
+class CarriesGoal(ReadsGoal):
+    """A transform that also carries that goal across steps, per agent on ParallelEnv."""
+
+    parallel_layout = "grouped"
+    carried_keys = ReadsGoal.state_keys
+
+
+class TestGoalTransition(CarriesGoal, CarriedStateContract, ReplayBufferTransformContract):
     def make_env(self, layout, batch_size=()):
         return point_env(layout, batch_size)
 
@@ -111,13 +127,8 @@ class TestGoalTransition(CarriedStateContract, ReplayBufferTransformContract):
     def malformed_keys(self):
         return {"observation_key": 3, "goal_key": ("goal", 1)}
 
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
 
-
-class TestIntrinsicReward(EnvTransformContract, ReplayBufferTransformContract):
-    state_keys = {layout: [key_in(layout, "goal")] for layout in LAYOUTS}
-
+class TestIntrinsicReward(ReadsGoal, EnvTransformContract, ReplayBufferTransformContract):
     def make_env(self, layout, batch_size=()):
         # Nothing in the env writes the goal: a primer provides one, as a policy would.
         env = point_env(layout, batch_size)
@@ -141,9 +152,6 @@ class TestIntrinsicReward(EnvTransformContract, ReplayBufferTransformContract):
 
     def malformed_keys(self):
         return {"out_key": 3, "goal_key": ("goal", 1), "observation_key": ""}
-
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
 
 
 def option_env(layout: str, batch_size=()) -> EnvBase:
@@ -188,11 +196,7 @@ def goal_reached(layout: str, **overrides) -> GoalReached:
     return GoalReached(**{**kwargs, **overrides})
 
 
-class TestGoalReached(CarriedStateContract, ReplayBufferTransformContract):
-    parallel_layout = "grouped"
-    state_keys = {layout: [key_in(layout, "goal")] for layout in LAYOUTS}
-    carried_keys = state_keys
-
+class TestGoalReached(CarriesGoal, CarriedStateContract, ReplayBufferTransformContract):
     def make_env(self, layout, batch_size=()):
         return option_env(layout, batch_size)
 
@@ -213,11 +217,8 @@ class TestGoalReached(CarriedStateContract, ReplayBufferTransformContract):
             "reached_key": "",
         }
 
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
 
-
-class TestOptionTracker(CarriedStateContract, EnvOnlyContract):
+class TestOptionTracker(NeedsObservation, CarriedStateContract, EnvOnlyContract):
     parallel_layout = "grouped"
     # The chain pays nothing until its end, so its running option return stays 0: the start
     # observation alone shows the carrying there; the counting agents earn at every step.
@@ -255,9 +256,6 @@ class TestOptionTracker(CarriedStateContract, EnvOnlyContract):
 
     def malformed_keys(self):
         return {"start_key": 3, "refresh_key": ("goal_refreshed", 1), "reward_key": ""}
-
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
 
 
 class TestTileCoding(EnvTransformContract, ReplayBufferTransformContract):
@@ -379,7 +377,7 @@ class TestDelayedReward(CarriedStateContract, EnvOnlyContract):
         return {"reward_key": "no_such_reward"}
 
 
-class TestHACLevelEpisodes(CarriedStateContract, EnvOnlyContract):
+class TestHACLevelEpisodes(NeedsObservation, CarriedStateContract, EnvOnlyContract):
     # One hierarchy per env: its levels' counters are per env, not per agent.
     layouts = ("flat", "nested")
     carried_keys = {
@@ -412,9 +410,6 @@ class TestHACLevelEpisodes(CarriedStateContract, EnvOnlyContract):
 
     def malformed_keys(self):
         return {"observation_key": 3, "state_key": ("hac", 1), "end_goal_key": ""}
-
-    def missing_key(self, layout):
-        return {"observation_key": "no_such_observation"}
 
 
 class TestTopLevelFrame(EnvTransformContract, EnvOnlyContract):

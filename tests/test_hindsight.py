@@ -118,17 +118,22 @@ def test_custom_keys():
     assert "obs" in rows.keys() and ("next", "obs") in rows.keys(True)
 
 
-def test_bad_arguments_fail_early():
-    with pytest.raises(ValueError, match="horizon"):
-        HindsightTransitions(0, 0.1)
-    with pytest.raises(ValueError, match="goal_threshold"):
-        HindsightTransitions(5, -0.1)
-    with pytest.raises(ValueError, match="action_threshold"):
-        HindsightTransitions(5, 0.1, action_threshold=[[0.1]])
-    with pytest.raises(ValueError, match="num_goals"):
-        HindsightTransitions(5, 0.1, num_goals=0)
-    with pytest.raises(TypeError, match="goal_key"):
-        HindsightTransitions(5, 0.1, goal_key=3)
+@pytest.mark.parametrize(
+    ("args", "kwargs", "error", "match"),
+    [
+        ((0, 0.1), {}, ValueError, "horizon"),
+        ((5, -0.1), {}, ValueError, "goal_threshold"),
+        ((5, 0.1), {"action_threshold": [[0.1]]}, ValueError, "action_threshold"),
+        ((5, 0.1), {"num_goals": 0}, ValueError, "num_goals"),
+        ((5, 0.1), {"goal_key": 3}, TypeError, "goal_key"),
+    ],
+)
+def test_bad_arguments_fail_early(args, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        HindsightTransitions(*args, **kwargs)
+
+
+def test_bad_episodes_fail_early():
     b = HindsightTransitions(5, 0.1, action_threshold=0.1)
     with pytest.raises(KeyError, match="tested"):
         b(episode(3).exclude("tested"))

@@ -272,6 +272,24 @@ def test_rollout_steps_only_the_ships_still_sailing():
         rollout_episodes(env, straight, env.reset(), max_steps=3)
 
 
+def sail_straight(env, observation, *, offset, max_steps, keys):
+    """One call of a ship that never turns, from the local ``observation``, in an unrotated
+    subtask frame shifted by ``offset`` from the top-level one."""
+    call = TensorDict(
+        observation=torch.tensor([observation]),
+        rotation=torch.zeros(1, 1),
+        offset=torch.tensor([offset]),
+        batch_size=[1],
+    )
+    return rollout_episodes(
+        env,
+        lambda td: td.set("action", torch.zeros(1, 1)),
+        env.reset(call, set_state=True),
+        max_steps=max_steps,
+        keys=keys,
+    )
+
+
 def test_top_level_frame_ends_the_call_and_pays_the_steps_left():
     """Leaving the top-level field ends a call early and repeats its last reward (eq. 4.11); the
     gate task's goal only ends it with stop_on_success."""
@@ -281,17 +299,8 @@ def test_top_level_frame_ends_the_call_and_pays_the_steps_left():
         env = TransformedEnv(base, TopLevelFrame(world, max_steps=50, stop_on_success=stop))
         check_env_specs(env)
         # local (40, 75) is world (40, 75) + (0, -72): 3 m above the world's edge, heading south
-        call = TensorDict(
-            observation=torch.tensor([[40.0, 75.0, math.pi, 0.0]]),
-            rotation=torch.zeros(1, 1),
-            offset=torch.tensor([[0.0, -72.0]]),
-            batch_size=[1],
-        )
-        episodes = rollout_episodes(
-            env,
-            lambda td: td.set("action", torch.zeros(1, 1)),
-            env.reset(call, set_state=True),
-            max_steps=50,
+        episodes = sail_straight(
+            env, [40.0, 75.0, math.pi, 0.0], offset=[0.0, -72.0], max_steps=50,
             keys=[("next", "reward"), ("next", "out_of_world"), ("next", "observation")],
         )
         assert episodes["mask"].sum().item() == 6  # 3.6 m south after 6 steps of 0.6 m
@@ -308,17 +317,8 @@ def test_top_level_frame_ends_the_call_and_pays_the_steps_left():
             ShipSteeringEnv(task="horizontal", max_steps=10),
             TopLevelFrame(world, max_steps=10, stop_on_success=stop),
         )
-        call = TensorDict(
-            observation=torch.tensor([[40.0, 75.0, 0.0, 0.0]]),
-            rotation=torch.zeros(1, 1),
-            offset=torch.tensor([[560.0, 524.8]]),
-            batch_size=[1],
-        )
-        episodes = rollout_episodes(
-            env,
-            lambda td: td.set("action", torch.zeros(1, 1)),
-            env.reset(call, set_state=True),
-            max_steps=10,
+        episodes = sail_straight(
+            env, [40.0, 75.0, 0.0, 0.0], offset=[560.0, 524.8], max_steps=10,
             keys=[("next", "top_success")],
         )
         assert episodes["mask"].sum().item() == length

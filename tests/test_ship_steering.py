@@ -195,14 +195,16 @@ def test_generator_draws_the_starts():
     assert torch.equal(a.reset(batch.clone())["observation"], first)
 
 
-def test_bad_arguments_raise():
-    with pytest.raises(ValueError, match="task must be one of"):
-        ShipSteeringEnv(task="lake")
-    with pytest.raises(ValueError, match="max_steps"):
-        ShipTask(max_steps=0)
-    with pytest.raises(ValueError, match="goal"):
-        ShipTask(goal="island")
-    with pytest.raises(ValueError, match="reward_scale"):
-        ShipSteeringEnv(task="gate", reward_scale=0.0)
-    with pytest.raises(TypeError, match="generator"):
-        ShipSteeringEnv(task="gate", generator=0)
+@pytest.mark.parametrize(
+    ("make", "kwargs", "error", "match"),
+    [
+        (ShipSteeringEnv, {"task": "lake"}, ValueError, "task must be one of"),
+        (ShipTask, {"max_steps": 0}, ValueError, "max_steps"),
+        (ShipTask, {"goal": "island"}, ValueError, "goal"),
+        (ShipSteeringEnv, {"task": "gate", "reward_scale": 0.0}, ValueError, "reward_scale"),
+        (ShipSteeringEnv, {"task": "gate", "generator": 0}, TypeError, "generator"),
+    ],
+)
+def test_bad_arguments_raise(make, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        make(**kwargs)

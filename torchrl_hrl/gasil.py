@@ -34,6 +34,7 @@ from torchrl.data import Composite
 from torchrl.objectives import GAILLoss
 
 from torchrl_hrl._checks import check_positive_int
+from torchrl_hrl._state import PartsState
 from torchrl_hrl.data.trajectory_buffer import TopKTrajectoryBuffer
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.ppo import PPO, spec_leaf
@@ -79,7 +80,7 @@ class _WithActionInput(TensorDictModuleBase):
         return tensordict
 
 
-class DiscriminatorUpdater:
+class DiscriminatorUpdater(PartsState):
     """Trains a :class:`~torchrl_hrl.modules.discriminator.Discriminator` with TorchRL's GAILLoss.
 
     GAILLoss labels the ``expert`` side 1 and the ``policy`` side 0; in GASIL the expert side is
@@ -119,6 +120,8 @@ class DiscriminatorUpdater:
         >>> metrics["train/d_accuracy"] > 0.95
         True
     """
+
+    state_parts = {"discriminator": "discriminator", "optimizer": "optimizer"}
 
     def __init__(
         self,
@@ -222,19 +225,9 @@ class DiscriminatorUpdater:
         )
         return metrics
 
-    def state_dict(self) -> dict:
-        return {
-            "discriminator": self.discriminator.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.discriminator.load_state_dict(state["discriminator"])
-        self.optimizer.load_state_dict(state["optimizer"])
-
 
 # ------------------------------------------------------------------------------ demonstrations
-class ExpertPairs:
+class ExpertPairs(PartsState):
     """GAIL's demonstration source: a fixed set of expert pairs, sampled uniformly.
 
     It has the interface :class:`ImitationReward` uses, as
@@ -289,16 +282,10 @@ class ExpertPairs:
         check_positive_int(batch_size, "batch_size")
         return self.pairs[torch.randint(len(self), (batch_size,), generator=self.generator)]
 
-    def state_dict(self) -> dict:
-        return {}
-
-    def load_state_dict(self, state: dict) -> None:
-        return None
-
 
 # ------------------------------------------------------------------------------ the component
 @dataclass
-class ImitationReward:
+class ImitationReward(PartsState):
     """The imitation-reward component that GASIL and GAIL add to PPO.
 
     Attributes:
@@ -314,6 +301,8 @@ class ImitationReward:
     updater: DiscriminatorUpdater
     reward: DiscriminatorReward
     demonstrations: TopKTrajectoryBuffer | ExpertPairs
+
+    state_parts = {"discriminator": "updater", "demonstrations": "demonstrations"}
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """The demonstrations see the batch, then the discriminator is trained on it against them.
@@ -341,19 +330,9 @@ class ImitationReward:
             nxt.set(t.imitation_key, torch.zeros_like(reward))
         return batch
 
-    def state_dict(self) -> dict:
-        return {
-            "discriminator": self.updater.state_dict(),
-            "demonstrations": self.demonstrations.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.updater.load_state_dict(state["discriminator"])
-        self.demonstrations.load_state_dict(state["demonstrations"])
-
 
 @dataclass
-class ImitationPPO:
+class ImitationPPO(PartsState):
     """PPO composed with an imitation reward: what :func:`make_gasil` and :func:`make_gail` return.
 
     Attributes:
@@ -366,12 +345,7 @@ class ImitationPPO:
     ppo: PPO
     imitation: ImitationReward
 
-    def state_dict(self) -> dict:
-        return {"ppo": self.ppo.state_dict(), "imitation": self.imitation.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.ppo.load_state_dict(state["ppo"])
-        self.imitation.load_state_dict(state["imitation"])
+    state_parts = {"ppo": "ppo", "imitation": "imitation"}
 
 
 @dataclass(frozen=True)

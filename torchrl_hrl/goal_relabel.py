@@ -30,6 +30,7 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import TD3Loss
 
 from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl._state import PartsState
 from torchrl_hrl.data.hindsight_relabel import (
     STRATEGIES,
     GoalReachedReward,
@@ -48,7 +49,7 @@ METHODS = ("td3_her", "gcsl", "td3")
 
 
 @dataclass
-class GoalRelabelAgent:
+class GoalRelabelAgent(PartsState):
     """What the goal-conditioned methods share: an actor, its exploration policy, the stored frames.
 
     Attributes:
@@ -88,12 +89,6 @@ class GoalRelabelAgent:
         """Run ``num_updates`` gradient steps (none until a batch is available); averaged losses."""
         raise NotImplementedError
 
-    def state_dict(self) -> dict:
-        raise NotImplementedError
-
-    def load_state_dict(self, state: dict) -> None:
-        raise NotImplementedError
-
 
 @dataclass
 class TD3GoalAgent(GoalRelabelAgent):
@@ -108,6 +103,9 @@ class TD3GoalAgent(GoalRelabelAgent):
     buffer: ReplayBuffer
     updater: OffPolicyUpdater
 
+    #: Networks, optimisers and update counts (not the replay buffer).
+    state_parts = {"updater": "updater"}
+
     def extend(self, frames: TensorDictBase) -> int:
         frames = self.stored(frames)
         self.buffer.extend(flatten_trajectories(frames))
@@ -121,13 +119,6 @@ class TD3GoalAgent(GoalRelabelAgent):
             for k, v in self.updater.step(self.buffer.sample()).items():
                 metrics.setdefault(f"train/{k}", []).append(v.item())
         return {k: sum(v) / len(v) for k, v in metrics.items()}
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers and update counts (not the replay buffer)."""
-        return {"updater": self.updater.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.updater.load_state_dict(state["updater"])
 
 
 @dataclass
@@ -149,6 +140,10 @@ class GCSLAgent(GoalRelabelAgent):
     relabel: HindsightRelabel
     buffer: ReplayBuffer | None = None
     num_updates: int = 0
+
+    #: Networks, optimisers and update counts (not the replay buffer).
+    state_parts = {"loss": "loss", "optimizer": "optimizer"}
+    state_counters = ("num_updates",)
 
     def extend(self, frames: TensorDictBase) -> int:
         frames = self.stored(frames)
@@ -191,19 +186,6 @@ class GCSLAgent(GoalRelabelAgent):
             self.num_updates += 1
             values.append(value)
         return {"train/loss_bc": sum(values) / len(values)} if values else {}
-
-    def state_dict(self) -> dict:
-        """Networks, optimisers and update counts (not the replay buffer)."""
-        return {
-            "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "num_updates": self.num_updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.num_updates = int(state["num_updates"])
 
 
 def make_goal_relabel_agent(

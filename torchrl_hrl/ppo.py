@@ -27,6 +27,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_hrl._checks import check_key, check_positive_int
+from torchrl_hrl._state import PartsState
 
 __all__ = ["PPO", "make_ppo", "ppo_update", "spec_leaf"]
 
@@ -72,7 +73,7 @@ class _StateIndependentScale(nn.Module):
 
 
 @dataclass
-class PPO:
+class PPO(PartsState):
     """PPO's parts, as :func:`make_ppo` builds them; :func:`ppo_update` trains them on a batch.
 
     GAE and the loss read the reward at ``("next", shaped_reward_key)``: plain PPO writes it with
@@ -105,6 +106,8 @@ class PPO:
     shaped_reward_key: NestedKey = "shaped_reward"
     reward_scale: float = 1.0
 
+    state_parts = {"loss": "loss", "optimizer": "optimizer"}
+
     @property
     def device(self) -> torch.device:
         """Where the networks live."""
@@ -115,13 +118,6 @@ class PPO:
         nxt = batch.get("next")
         nxt.set(self.shaped_reward_key, self.reward_scale * nxt.get(self.reward_key))
         return batch
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
 
 
 def make_ppo(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -350,13 +350,12 @@ class SegmentBuilder:
         # A reset must refresh the goal: a frame after an episode end (in this call, or at the end of the
         # previous call) that keeps the old goal is a pipeline error, not a segment boundary to guess.
         after_end = (prev_done | (env_first & expect_refresh[env])) & ~refresh
-        if after_end.any():
-            i = int(after_end.nonzero()[0])
-            raise ValueError(
-                f"env {self._env_index(int(env[i]), env_shape)}: a frame that follows the end of an episode or "
-                f"of a complete {c}-step segment has {self.refresh_key!r} False; the goal must be refreshed "
-                f"there (the GoalRefresh period must equal c={c} and it must refresh at every reset)"
-            )
+        self._fail_at(
+            after_end, env, env_shape,
+            lambda i: f"a frame that follows the end of an episode or of a complete {c}-step segment "
+            f"has {self.refresh_key!r} False; the goal must be refreshed there (the GoalRefresh period "
+            f"must equal c={c} and it must refresh at every reset)",
+        )
 
         # Segment boundaries: every refresh, plus the first frame of each env stream (so a stream that
         # begins mid-segment forms an "orphan" segment, treated like the others but never emitted).
@@ -369,13 +368,12 @@ class SegmentBuilder:
         valid = refresh[seg_first]
         # An orphan has at least one unseen earlier frame, so c visible frames already make it too long.
         too_long = (length > c) | (~valid & (length >= c))
-        if too_long.any():
-            j = int(too_long.nonzero()[0])
-            raise ValueError(
-                f"env {self._env_index(int(env[seg_first[j]]), env_shape)}: {int(length[j])} consecutive frames "
-                f"{'' if bool(valid[j]) else '(plus earlier unseen ones) '}without a goal refresh, more than "
-                f"c={c}; the GoalRefresh period must equal c"
-            )
+        self._fail_at(
+            too_long, env[seg_first], env_shape,
+            lambda j: f"{int(length[j])} consecutive frames "
+            f"{'' if bool(valid[j]) else '(plus earlier unseen ones) '}without a goal refresh, more "
+            f"than c={c}; the GoalRefresh period must equal c",
+        )
         # Only the last segment of an env stream can be unfinished: it is complete when it ends an episode
         # or has c frames (then the next frame must be a refresh); otherwise its next frame is unknown.
         complete = ~env_last[seg_last] | done[seg_last] | (length == c)
@@ -477,10 +475,16 @@ class SegmentBuilder:
         return value.reshape(n_frames).bool()
 
     @staticmethod
-    def _env_index(flat: int, env_shape: torch.Size):
-        if not env_shape:
-            return "()"
-        return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), tuple(env_shape)))
+    def _fail_at(bad: torch.Tensor, env_of: torch.Tensor, env_shape: torch.Size,
+                 problem: Callable[[int], str]) -> None:
+        """A ValueError at the first True of ``bad``, naming its env (``env_of``, flat indices
+        into ``env_shape``) and saying ``problem(i)``, ``i`` that position in ``bad``."""
+        if not bad.any():
+            return
+        i = int(bad.nonzero()[0])
+        flat = torch.tensor(int(env_of[i]))
+        index = tuple(int(k) for k in torch.unravel_index(flat, tuple(env_shape))) if env_shape else "()"
+        raise ValueError(f"env {index}: {problem(i)}")
 
     def __repr__(self) -> str:
         carried = 0 if self._carry_env is None else int(self._carry_env.shape[0])

@@ -13,9 +13,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 
 from torchrl_hrl._checks import check_positive_int
+from torchrl_hrl._state import PartsState
 
 
-class OffPolicyUpdater:
+class OffPolicyUpdater(PartsState):
     """Optimises a TorchRL off-policy loss module: critic every step, actor and targets every ``policy_delay``.
 
     ``"loss_actor"`` drives the actor's parameters (``loss.actor_network_params``); every other
@@ -51,6 +52,9 @@ class OffPolicyUpdater:
         >>> sorted(updater.step(batch).keys())
         ['loss_actor', 'loss_qvalue']
     """
+
+    state_parts = {"loss": "loss", "actor_optim": "actor_optim", "critic_optim": "critic_optim"}
+    state_counters = ("num_updates",)
 
     def __init__(
         self,
@@ -140,17 +144,3 @@ class OffPolicyUpdater:
             self.target_updater.step()
         self.num_updates += 1
         return out
-
-    def state_dict(self) -> dict:
-        return {
-            "loss": self.loss.state_dict(),
-            "actor_optim": self.actor_optim.state_dict(),
-            "critic_optim": self.critic_optim.state_dict(),
-            "num_updates": self.num_updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.actor_optim.load_state_dict(state["actor_optim"])
-        self.critic_optim.load_state_dict(state["critic_optim"])
-        self.num_updates = int(state["num_updates"])

@@ -21,7 +21,12 @@ from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_hrl._checks import check_key
-from torchrl_hrl.transforms.goal_transition import _reset_mask, _set_spec
+from torchrl_hrl.transforms.goal_transition import (
+    _declare_state,
+    _observation_leaf,
+    _reset_mask,
+    _set_spec,
+)
 
 __all__ = ["GoalReached", "OptionTracker", "goal_equals"]
 
@@ -238,14 +243,6 @@ class GoalReached(Transform):
         return self._reset(tensordict, tensordict_reset)
 
     # ---------------------------------------------------------------- specs
-    def _observation_leaf_spec(self, observation_spec: Composite) -> TensorSpec:
-        keys = list(observation_spec.keys(True, True))
-        if self.observation_key not in keys:
-            raise ValueError(
-                f"GoalReached: observation_key={self.observation_key!r} is not in the env's observation "
-                f"spec; available keys are {keys}"
-            )
-        return observation_spec[self.observation_key]
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         parent = self.parent
@@ -257,7 +254,7 @@ class GoalReached(Transform):
                     f"GoalReached: {clash} are reward or done keys of the env {sorted(map(str, taken))}; "
                     "the task reward and done flags must stay untouched, pick other keys"
                 )
-        obs_spec = self._observation_leaf_spec(observation_spec)
+        obs_spec = _observation_leaf(self, observation_spec)
         lead = obs_spec.shape[:-1]
         dtype = obs_spec.dtype if obs_spec.dtype.is_floating_point else torch.get_default_dtype()
         observation_spec[self.reward_key] = Unbounded(shape=(*lead, 1), dtype=dtype, device=obs_spec.device)
@@ -268,7 +265,7 @@ class GoalReached(Transform):
         return observation_spec
 
     def _goal_spec_for(self, observation_spec: Composite) -> TensorSpec:
-        obs_spec = self._observation_leaf_spec(observation_spec)
+        obs_spec = _observation_leaf(self, observation_spec)
         if self.goal_spec is None:
             dtype = obs_spec.dtype if obs_spec.dtype.is_floating_point else torch.get_default_dtype()
             return Unbounded(shape=obs_spec.shape, dtype=dtype, device=obs_spec.device)
@@ -471,17 +468,10 @@ class OptionTracker(Transform):
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
-        state_spec = input_spec["full_state_spec"]
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
         observation_spec = self.parent.full_observation_spec
         leaves = self._leaves(observation_spec)
-        declared = {*state_spec.keys(True, True), *input_spec["full_action_spec"].keys(True, True)}
-        for key in (self.start_key, self.return_key, self.refresh_key):
-            if key not in declared:
-                _set_spec(state_spec, key, leaves[key], observation_spec)
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        carried = {key: leaves[key] for key in (self.start_key, self.return_key, self.refresh_key)}
+        return _declare_state(input_spec, carried, observation_spec, replace=False)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(observation_key={self.observation_key!r}, "

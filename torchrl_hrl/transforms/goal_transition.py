@@ -62,6 +62,47 @@ def _set_spec(target: Composite, key: NestedKey, leaf: TensorSpec, layout: Compo
     node[parts[-1]] = leaf
 
 
+
+
+def _observation_leaf(transform: Transform, observation_spec: Composite) -> TensorSpec:
+    """The spec of ``transform.observation_key`` in the env's ``observation_spec``.
+
+    A missing key is a ValueError that names the transform and the keys the env has.
+    """
+    keys = list(observation_spec.keys(True, True))
+    if transform.observation_key not in keys:
+        raise ValueError(
+            f"{type(transform).__name__}: observation_key={transform.observation_key!r} is not in "
+            f"the env's observation spec; available keys are {keys}"
+        )
+    return observation_spec[transform.observation_key]
+
+def _declare_state(
+    input_spec: Composite,
+    leaves: dict[NestedKey, TensorSpec],
+    layout: Composite,
+    *,
+    replace: bool,
+) -> Composite:
+    """Declares ``leaves`` as state entries of ``input_spec``, parents shaped as in ``layout``.
+
+    An entry the env reads at step time but that the policy (or the transform itself) writes
+    must be in the state spec, so that batched envs forward it to their workers. With
+    ``replace=False`` an entry already declared as state or action (by an earlier transform, a
+    TensorDictPrimer) is left as it is.
+    """
+    state_spec = input_spec["full_state_spec"]
+    if state_spec is None:
+        state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+    declared = set()
+    if not replace:
+        declared = {*state_spec.keys(True, True), *input_spec["full_action_spec"].keys(True, True)}
+    for key, leaf in leaves.items():
+        if key not in declared:
+            _set_spec(state_spec, key, leaf, layout)
+    input_spec["full_state_spec"] = state_spec
+    return input_spec
+
 class _GoalConditionedTransform(Transform):
     """Shared plumbing of the transforms that compare ``s + g`` with ``s'`` on ``goal_dims``.
 
@@ -115,13 +156,7 @@ class _GoalConditionedTransform(Transform):
 
     def _observation_leaf_spec(self, observation_spec: Composite) -> TensorSpec:
         """The observation's spec in the parent, with ``goal_dims`` checked against its size."""
-        keys = list(observation_spec.keys(True, True))
-        if self.observation_key not in keys:
-            raise ValueError(
-                f"{type(self).__name__}: observation_key={self.observation_key!r} is not in the "
-                f"env's observation spec; available keys are {keys}"
-            )
-        spec = observation_spec[self.observation_key]
+        spec = _observation_leaf(self, observation_spec)
         if len(spec.shape) == 0:
             raise ValueError(
                 f"{type(self).__name__}: the observation {self.observation_key!r} must have a "
@@ -341,16 +376,11 @@ class GoalTransition(_GoalConditionedTransform):
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
-        # The policy writes the goal before the step and the env reads it: a state entry,
-        # so that batched envs forward it to their workers (see the class docstring).
-        state_spec = input_spec["full_state_spec"]
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        # The policy writes the goal before the step and the env reads it (see the class
+        # docstring).
         observation_spec = self.parent.full_observation_spec
-        goal_spec = self._goal_spec_for(observation_spec)
-        _set_spec(state_spec, self.goal_key, goal_spec, observation_spec)
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        goal = {self.goal_key: self._goal_spec_for(observation_spec)}
+        return _declare_state(input_spec, goal, observation_spec, replace=True)
 
     # ---------------------------------------------------------------- env hooks
     def _zero_goal(self, tensordict_reset: TensorDictBase) -> torch.Tensor:

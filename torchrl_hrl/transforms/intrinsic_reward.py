@@ -18,8 +18,8 @@ from torchrl_hrl._checks import check_key
 from torchrl_hrl.transforms.goal_transition import (
     GoalTransition,
     _as_tuple,
+    _declare_state,
     _GoalConditionedTransform,
-    _set_spec,
 )
 
 __all__ = ["IntrinsicReward"]
@@ -163,23 +163,15 @@ class IntrinsicReward(_GoalConditionedTransform):
         # The goal is read at step time; declare it as a state entry unless an earlier
         # transform (GoalTransition, a TensorDictPrimer) already did, so that batched envs
         # forward a policy-written goal to their workers.
-        state_spec = input_spec["full_state_spec"]
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
-        declared = set(state_spec.keys(True, True)) | set(
-            input_spec["full_action_spec"].keys(True, True)
+        observation_spec = self.parent.full_observation_spec
+        obs_spec = self._observation_leaf_spec(observation_spec)
+        goal_spec = Unbounded(
+            shape=(*obs_spec.shape[:-1], self.goal_size),
+            dtype=self._goal_dtype(obs_spec.dtype),
+            device=obs_spec.device,
         )
-        if self.goal_key not in declared:
-            observation_spec = self.parent.full_observation_spec
-            obs_spec = self._observation_leaf_spec(observation_spec)
-            goal_spec = Unbounded(
-                shape=(*obs_spec.shape[:-1], self.goal_size),
-                dtype=self._goal_dtype(obs_spec.dtype),
-                device=obs_spec.device,
-            )
-            _set_spec(state_spec, self.goal_key, goal_spec, observation_spec)
-        input_spec["full_state_spec"] = state_spec
-        return input_spec
+        return _declare_state(input_spec, {self.goal_key: goal_spec}, observation_spec,
+                              replace=False)
 
     # ---------------------------------------------------------------- env hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
