@@ -12,7 +12,10 @@ names (and, with the run's seed, the values) of its metrics.csv. Writes RUN_DIR/
 
 ``--video`` draws the evaluation episode top-down, one frame per env step: the path so far, the
 subgoals the high level has set so far (absolute positions ``s_t + g_t``), the target and the
-arena (walls, and for the Ant tasks the chasm, movable blocks or apples).
+arena (walls, and for the Ant tasks the chasm, movable blocks or apples); HAC's point task the
+same way (the subgoals are the level above's goals). For the MuJoCo tasks of gasil_mujoco the
+frames are MuJoCo's own rendering (headless through EGL). The other recipes have no picture:
+``--video`` is refused in one line.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import argparse
 import dataclasses
 import importlib.util
 import json
+import os
 import sys
 import tempfile
 import time
@@ -31,6 +35,7 @@ from types import ModuleType, SimpleNamespace
 from typing import Any
 
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm import tqdm
 
 from torchrl_hrl.experiment import write_json
@@ -47,11 +52,14 @@ class Evaluation:
         metrics: the recipe's ``eval/`` metrics.
         episode: one deterministic episode ``[T]`` (for the video), or ``None``.
         draw: ``draw(png_path, episode, t)`` draws the episode's first ``t`` steps top-down.
+        frames: ``frames(every)``: the env's own rendering of an evaluation episode instead,
+            ``[N, H, W, 3]`` uint8 at steps 0, ``every``, 2 ``every``, ...
     """
 
     metrics: dict[str, float]
     episode: Any = None
     draw: Callable[[Path, Any, int], None] | None = None
+    frames: Callable[[int], Any] | None = None
 
 
 def import_recipe(name: str) -> ModuleType:
@@ -129,16 +137,132 @@ def evaluate_goal_relabel(module: ModuleType, cfg, path: Path) -> Evaluation:
     return Evaluation({f"eval/{method}_{k}": v for k, v in module.evaluate(policy, cfg).items()})
 
 
+def _saved_norm(path: Path) -> dict[str, torch.Tensor]:
+    """The observation normaliser's statistics the policy was trained with."""
+    facts = policy_info(path)["builder_kwargs"]["observation_transforms"]
+    norm = next(f for f in facts if f["type"] == "ObservationNorm")
+    return {k: torch.tensor(norm[k], dtype=torch.float32) for k in ("loc", "scale")}
+
+
+def evaluate_gasil_mujoco(module: ModuleType, cfg, path: Path) -> Evaluation:
+    """The recipe's evaluation env (delayed reward, the saved normaliser), seeded as in training."""
+    env = module.make_env(cfg, _saved_norm(path))
+    env.set_seed(cfg.seed + 10_000)
+    metrics = module.evaluate(env, load_policy(path, env), cfg)
+
+    def frames(every: int):
+        return _rendered_episode(path, module.ENVS[cfg.env], cfg, every)
+
+    return Evaluation(metrics, frames=frames)
+
+
+@torch.no_grad()
+def _rendered_episode(path: Path, gym_id: str, cfg, every: int):
+    """The first evaluation episode as MuJoCo renders it, a frame every ``every`` steps (kept
+    one at a time: a whole episode of 480 x 480 pictures would not fit in memory)."""
+    from torchrl.envs import GymEnv
+
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless rendering
+    env = policy_env(path, GymEnv(gym_id, max_episode_steps=cfg.max_episode_steps,
+                                  from_pixels=True, pixels_only=False))
+    env.set_seed(cfg.seed + 10_000)
+    policy = load_policy(path, env)
+    td = env.reset()
+    frames = [td["pixels"]]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in tqdm(range(1, cfg.max_episode_steps + 1), desc="render", unit="step"):
+            td = env.step(policy(td))
+            if t % every == 0:
+                frames.append(td["next", "pixels"])
+            if td["next", "done"].any():
+                break
+            td = step_mdp(td).exclude("pixels")
+    return torch.stack(frames).numpy()
+
+
+def evaluate_hac(module: ModuleType, cfg, path: Path) -> Evaluation:
+    """The recipe's evaluation: a deterministic HAC episode per env, from the same seeded starts."""
+    env = policy_env(path, module.make_base_env(cfg, cfg.eval_episodes).base_env)
+    agent = dataclasses.replace(module.make_agent(cfg, module.make_base_env(cfg, 1), "cpu"),
+                                policy=load_policy(path, env))
+    env.set_seed(10_000_000 + 1000 * cfg.seed)
+    out = agent.evaluate(env)
+    metrics = {"eval/success": out["success"].float().mean().item(),
+               "eval/steps": out["steps"].float().mean().item()}
+    if cfg.env != "point":
+        return Evaluation(metrics)
+    # One episode from the first evaluation start, in the arena's units (the policy's are scaled).
+    env = policy_env(path, module.make_base_env(cfg, 1).base_env)
+    env.set_seed(10_000_000 + 1000 * cfg.seed)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episode = env.rollout(module.horizon(cfg) ** cfg.levels, agent.policy)[0]
+    norm = next(f for f in policy_info(path)["builder_kwargs"]["observation_transforms"]
+                if f["type"] == "ObservationNorm")
+    loc, scale = norm["loc"], norm["scale"]
+    arena = module.make_base_env(cfg, 1).base_env
+
+    def draw(png: Path, ep, t: int) -> None:
+        from torchrl_hrl.plotting import plot_topdown
+
+        positions = torch.cat([ep["observation"][:1], ep["next", "observation"][:t]]) * scale + loc
+        # level 0's goal is the subgoal level 1 set; drawn where it changes
+        goals = ep["hac", "goal"][: t + 1, 0, :2]
+        changed = torch.cat([torch.ones(1, dtype=torch.bool), (goals[1:] != goals[:-1]).any(-1)])
+        plot_topdown(png, positions=positions, subgoals=goals[changed] * scale + loc,
+                     target=(ep["target"][0] * scale + loc).tolist(), walls=arena.walls,
+                     success_radius=arena.success_radius, title=f"HAC, step {t}",
+                     bounds=(arena.bounds_low.tolist(), arena.bounds_high.tolist()))
+
+    return Evaluation(metrics, episode.cpu(), draw)
+
+
+def evaluate_hdqn_sdp(module: ModuleType, cfg, path: Path) -> Evaluation:
+    """One (agent, seed) run of the study: its greedy episodes on the recipe's env."""
+    name = "hdqn" if policy_info(path)["builder"] == "hdqn" else "dqn"
+    policy = load_policy(path, module.make_env(name, 1))
+    return Evaluation(module.evaluate(name, SimpleNamespace(policy=policy), cfg, cfg.seed))
+
+
+def evaluate_hpg_ship_steering(module: ModuleType, cfg, path: Path) -> Evaluation:
+    """The learner policy.pt holds (the last run trained): the recipe's greedy episodes, under its
+    eval/ names."""
+    info = policy_info(path)
+    task, learner = info["builder_kwargs"]["task"]["goal"], info["builder"].removeprefix("hpg_")
+    agent = module.make_learner(cfg, task, learner, torch.Generator().manual_seed(0), "cpu")
+    if learner == "flat":
+        agent = dataclasses.replace(agent, policy=load_policy(path, agent.env))
+    else:  # the learner's loop runs its modules: the saved ones take their place
+        torch.nn.ModuleDict({"q": agent.q, "subtasks": agent.policies}).load_state_dict(
+            load_policy(path).state_dict())
+    metrics = module.evaluate(agent, cfg.eval_episodes, seed=10_000 + cfg.seed)
+    prefix = f"eval/{task}/{learner}"
+    return Evaluation({f"{prefix}/{k}": metrics[k] for k in ("success", "return_mean")})
+
+
 #: recipe name -> evaluate(recipe module, config, policy path).
 EVALUATORS: dict[str, Callable[[ModuleType, Any, Path], Evaluation]] = {
     "hiro_point": evaluate_hiro_point,
     "hiro_ant": evaluate_hiro_ant,
     "goal_relabel": evaluate_goal_relabel,
+    "gasil_mujoco": evaluate_gasil_mujoco,
+    "hac": evaluate_hac,
+    "hdqn_sdp": evaluate_hdqn_sdp,
+    "hpg_ship_steering": evaluate_hpg_ship_steering,
 }
 
 
-#: the recipes whose evaluation returns an episode to draw.
-VIDEOS = ("hiro_point", "hiro_ant")
+#: the recipes whose evaluation returns an episode to draw or render.
+VIDEOS = ("hiro_point", "hiro_ant", "hac", "gasil_mujoco")
+
+
+def video_refusal(recipe: str, cfg) -> str | None:
+    """Why ``--video`` cannot show this run (``None``: it can)."""
+    if recipe not in VIDEOS:
+        return f"evaluate.py draws episodes of {sorted(VIDEOS)}, not {recipe!r}"
+    if recipe == "hac" and cfg.env != "point":
+        return f"HAC's {cfg.env} task has no top-down picture (its point task has)"
+    return None
 
 
 def video_path(path: Path) -> Path:
@@ -153,18 +277,21 @@ def video_path(path: Path) -> Path:
 
 
 def write_video(path: Path, evaluation: Evaluation, *, every: int = 1, fps: int = 10) -> int:
-    """Draw the episode at steps 0, ``every``, 2 ``every``, ... into ``path`` (MP4 or GIF);
-    returns the number of frames."""
+    """Draw (or render) the episode at steps 0, ``every``, 2 ``every``, ... into ``path`` (MP4 or
+    GIF); returns the number of frames."""
     import imageio.v3 as iio
     import numpy as np
 
-    steps = evaluation.episode.shape[0]
-    frames = []
-    with tempfile.TemporaryDirectory() as tmp:
-        png = Path(tmp) / "frame.png"
-        for t in tqdm(range(0, steps + 1, every), desc="video", unit="frame"):
-            evaluation.draw(png, evaluation.episode, t)
-            frames.append(iio.imread(png)[..., :3])
+    if evaluation.frames is not None:
+        frames = list(evaluation.frames(every))
+    else:
+        steps = evaluation.episode.shape[0]
+        frames = []
+        with tempfile.TemporaryDirectory() as tmp:
+            png = Path(tmp) / "frame.png"
+            for t in tqdm(range(0, steps + 1, every), desc="video", unit="frame"):
+                evaluation.draw(png, evaluation.episode, t)
+                frames.append(iio.imread(png)[..., :3])
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".gif":
         iio.imwrite(path, np.stack(frames), duration=1000 / fps, loop=0)
@@ -208,10 +335,12 @@ def main(argv: list[str]) -> dict[str, Any]:
                          f"{sorted(EVALUATORS)}")
     video = None if args.video is None else video_path(args.video)
     if video is not None and recipe not in VIDEOS:
-        raise SystemExit(f"error: --video: evaluate.py draws episodes of {sorted(VIDEOS)}, not {recipe!r}")
+        raise SystemExit(f"error: --video: {video_refusal(recipe, None)}")
     module = import_recipe(recipe)
     overrides = {k: v for k, v in (("eval_episodes", args.episodes), ("seed", args.seed)) if v is not None}
     cfg = recipe_config(module, json.loads((run_dir / "config.json").read_text()), **overrides)
+    if video is not None and video_refusal(recipe, cfg) is not None:
+        raise SystemExit(f"error: --video: {video_refusal(recipe, cfg)}")
     torch.manual_seed(cfg.seed)
     start = time.perf_counter()
     evaluation = EVALUATORS[recipe](module, cfg, path)

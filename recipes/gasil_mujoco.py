@@ -41,6 +41,7 @@ from torchrl_hrl.experiment import parse_preset_config, save_checkpoint
 from torchrl_hrl.gasil import DiscriminatorSettings, ImitationPPO, make_gail, make_gasil
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.ppo import PPO, make_ppo, ppo_update
+from torchrl_hrl.saved_policy import ppo_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 from torchrl_hrl.transforms.delayed_reward import DelayedReward
 
@@ -305,7 +306,9 @@ def main(cfg: Config) -> dict:
     state = train(collector, Checkpointed(agent, env), step, run=run, state=state,
                   total_frames=cfg.total_frames, eval_every=cfg.eval_every,
                   checkpoint_every=cfg.checkpoint_every,
-                  evaluate=lambda st: evaluate(eval_env, ppo.actor, cfg), policy=ppo.actor,
+                  evaluate=lambda st: evaluate(eval_env, ppo.actor, cfg),
+                  policy=ppo_export(ppo.actor, env, num_cells=cfg.num_cells,
+                                    action_key=env.action_key, recipe="gasil_mujoco"),
                   desc=f"{cfg.method} {cfg.env}", show=("eval/return",))
 
     if cfg.method != "gail":  # the demonstrations a gail run imitates

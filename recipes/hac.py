@@ -28,6 +28,7 @@ from torchrl_hrl.envs import PointNavEnv
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.hac import HAC, make_hac
 from torchrl_hrl.plotting import plot_curves
+from torchrl_hrl.saved_policy import hac_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 
@@ -193,7 +194,8 @@ def main(cfg: Config) -> dict:
 
     state = train(collector, agent, step, run=run, state=state, total_frames=cfg.total_frames,
                   eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every,
-                  evaluate=evaluate, policy=agent.policy, desc=f"hac {cfg.env} k={cfg.levels}",
+                  evaluate=evaluate, policy=hac_export(agent, env, recipe="hac"),
+                  desc=f"hac {cfg.env} k={cfg.levels}",
                   show=("eval/success",))
 
     frames_eval, success_eval = run.log.series("eval/success")

@@ -31,6 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_expected_reward
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.hdqn import FlatDQNAgent, HDQNAgent, hdqn_transforms, make_flat_dqn, make_hdqn
+from torchrl_hrl.saved_policy import dqn_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, crossed, train
 
 AGENTS = ("hdqn", "dqn")
@@ -201,7 +202,8 @@ def train_one(name: str, seed: int, cfg: Config, folder: Path) -> dict:
                   total_frames=cfg.total_frames, eval_every=cfg.eval_every,
                   checkpoint_every=cfg.checkpoint_every,
                   evaluate=lambda st: evaluate(name, agent, cfg, seed, run.device),
-                  policy=agent.policy, desc=f"{name}/seed{seed}", show=("eval/episode_reward",))
+                  policy=dqn_export(agent, env, num_cells=cfg.num_cells, recipe="hdqn_sdp"),
+                  desc=f"{name}/seed{seed}", show=("eval/episode_reward",))
     frames, _ = run.log.series("eval/episode_reward")
     curve = {"frames": frames, **{k: run.log.series(k)[1] for k in CURVES}}
     return {"curve": curve, "final": {k: curve[k][-1] for k in CURVES}, "frames": state.frames,

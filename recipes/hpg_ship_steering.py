@@ -43,6 +43,7 @@ from torchrl_hrl.hpg import (
     make_hierarchical_ship_learner,
 )
 from torchrl_hrl.plotting import plot_curves
+from torchrl_hrl.saved_policy import hpg_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
 
 Task = Literal["gate", "region"]
@@ -298,11 +299,7 @@ def main(cfg: Config) -> dict:
             ev = evaluate(agent, cfg.eval_episodes, seed=10_000 + cfg.seed)
             return {f"eval/{name}/{k}": ev[k] for k in ("success", "return_mean")}
 
-        policy = (
-            agent.policy
-            if isinstance(agent, FlatShipLearner)
-            else torch.nn.ModuleDict({"q": agent.q, "subtasks": agent.policies})
-        )
+        policy = hpg_export(agent, recipe="hpg_ship_steering")
         state = train(
             rounds(max(end - state.frames, 0) // cfg.window, cfg.window),
             runs,

@@ -149,3 +149,190 @@ def test_goal_relabel_policy_and_evaluation(tmp_path):
         k: float(v) for k, v in row.items() if k.startswith("eval/td3_")}
     with pytest.raises(SystemExit, match="--video: evaluate.py draws episodes of"):
         evaluate.main([str(run), "--video", str(tmp_path / "v.gif")])
+
+
+# one evaluation, at the end; short episodes, for MuJoCo's slow software rendering in the video test
+GASIL_FLAGS = ["--preset", "smoke", "--eval-every", "3072", "--max-episode-steps", "40"]
+
+
+@pytest.fixture(scope="module")
+def gasil_run(tmp_path_factory):
+    recipe = load_recipe("gasil_mujoco")
+    out = tmp_path_factory.mktemp("gasil_mujoco") / "run"
+    recipe.main(recipe.parse_config([*GASIL_FLAGS, "--out", str(out)]))
+    return recipe, out
+
+
+def test_gasil_policy_carries_its_normaliser_and_acts_like_the_trained_one(gasil_run):
+    from torchrl.envs import GymEnv
+
+    recipe, run = gasil_run
+    cfg = recipe.parse_config(GASIL_FLAGS)
+    saved = torch.load(run / "checkpoint.pt", weights_only=True)["agent"]
+    env = recipe.make_env(cfg, saved["norm"])
+    agent = recipe.make_agent(cfg, env, None, torch.device("cpu"))
+    recipe.Checkpointed(agent, env).load_state_dict(saved)
+    # A bare task env behind the saved pre-processing sees what the recipe's env sees.
+    bare = policy_env(run / "policy.pt", GymEnv(recipe.ENVS[cfg.env]))
+    bare.set_seed(5)
+    env.set_seed(5)
+    td = env.reset()
+    assert torch.equal(bare.reset()["observation"], td["observation"])
+    policy = load_policy(run / "policy.pt", bare)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        want = agent.ppo.actor(td.clone())["action"]
+    assert torch.equal(policy(td.clone())["action"], want)
+    # Without the pre-processing the policy would read raw float64 observations.
+    with pytest.raises(ValueError, match=r"observation_spec\['observation'\] differs.*policy_env"):
+        load_policy(run / "policy.pt", GymEnv(recipe.ENVS[cfg.env]))
+
+
+def test_gasil_evaluation_equals_the_runs_final_one(gasil_run):
+    _, run = gasil_run
+    out = evaluate.main([str(run)])
+    row = [r for r in rows(run / "metrics.csv") if r.get("eval/return", "") != ""][-1]
+    assert {k: v for k, v in out.items() if k.startswith("eval/")} == {
+        k: float(v) for k, v in row.items() if k.startswith("eval/")}
+    assert json.loads((run / "evaluation.json").read_text())["recipe"] == "gasil_mujoco"
+
+
+@pytest.fixture(scope="module")
+def hac_run(tmp_path_factory):
+    recipe = load_recipe("hac")
+    out = tmp_path_factory.mktemp("hac") / "run"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--out", str(out)]))
+    return recipe, out
+
+
+def test_hac_policy_carries_its_levels_and_acts_like_the_trained_one(hac_run):
+    recipe, run = hac_run
+    cfg = recipe.parse_config(["--preset", "smoke"])
+    agent = recipe.make_agent(cfg, recipe.make_base_env(cfg, 1), torch.device("cpu"))
+    agent.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=True)["agent"])
+    # the bare point task: policy_env adds the observation scaling and HACLevelEpisodes
+    env = policy_env(run / "policy.pt", recipe.make_base_env(cfg, 3).base_env)
+    policy = load_policy(run / "policy.pt", env)
+    env.set_seed(1)
+    rollout = env.rollout(12, policy)
+    assert rollout["action"].shape == (3, 12, 2) and (rollout["observation"].abs() <= 1).all()
+    td = rollout[:, 7]  # mid-episode: the levels' goals and attempts come from the env
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        want = agent.policy(td.clone())
+    got = policy(td.clone())
+    assert torch.equal(got["action"], want["action"])
+    assert torch.equal(got["hac", "goal"], want["hac", "goal"])
+    with pytest.raises(ValueError, match=r"holds no .*'hac'.*policy_env"):
+        load_policy(run / "policy.pt", recipe.make_base_env(cfg, 3))
+
+
+def test_hac_evaluation_equals_the_runs_final_one(hac_run):
+    _, run = hac_run
+    out = evaluate.main([str(run)])
+    row = [r for r in rows(run / "metrics.csv") if r.get("eval/success", "") != ""][-1]
+    assert {k: v for k, v in out.items() if k.startswith("eval/")} == {
+        k: float(v) for k, v in row.items() if k.startswith("eval/")}
+    assert out["episodes"] == 3
+
+
+HDQN_FLAGS = ["--preset", "smoke", "--num-seeds", "1", "--total-frames", "2000"]
+
+
+@pytest.fixture(scope="module")
+def hdqn_study(tmp_path_factory):
+    recipe = load_recipe("hdqn_sdp")
+    out = tmp_path_factory.mktemp("hdqn_sdp") / "study"
+    recipe.main(recipe.parse_config([*HDQN_FLAGS, "--out", str(out)]))
+    return recipe, out
+
+
+@pytest.mark.parametrize("name", ["hdqn", "dqn"])
+def test_hdqn_policies_act_like_the_trained_ones(hdqn_study, name):
+    recipe, out = hdqn_study
+    run = out / name / "seed0"
+    cfg = recipe.parse_config(HDQN_FLAGS)
+    agent = recipe.make_agent(name, recipe.make_env(name, 1), cfg)
+    agent.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=True)["agent"])
+    # the bare chains: policy_env adds what the policy reads (h-DQN: the option tracking)
+    env = policy_env(run / "policy.pt", recipe.StochasticDecisionEnv(batch_size=[6]))
+    policy = load_policy(run / "policy.pt", env)
+    env.set_seed(3)
+    rollout = env.rollout(8, policy, break_when_any_done=False)
+    for t in (0, 5):  # an episode start and a step inside an option
+        td = rollout[:, t].exclude("next")
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            want = agent.policy(td.clone())
+        got = policy(td.clone())
+        assert torch.equal(got["action"], want["action"])
+        if name == "hdqn":
+            assert torch.equal(got["goal"], want["goal"])
+
+
+def test_hdqn_evaluation_equals_each_runs_final_one(hdqn_study):
+    _, out = hdqn_study
+    for name in ("hdqn", "dqn"):
+        run = out / name / "seed0"
+        got = {k: v for k, v in evaluate.main([str(run)]).items() if k.startswith("eval/")}
+        row = [r for r in rows(run / "metrics.csv") if r.get("eval/episode_reward", "") != ""][-1]
+        assert got == {k: float(v) for k, v in row.items() if k.startswith("eval/")}
+    with pytest.raises(SystemExit, match="no policy.pt"):  # the study's top folder
+        evaluate.main([str(out)])
+
+
+@pytest.fixture(scope="module", params=["flat", "hierarchical"])
+def hpg_run(request, tmp_path_factory):
+    recipe = load_recipe("hpg_ship_steering")
+    out = tmp_path_factory.mktemp(f"hpg_{request.param}") / "run"
+    flags = ["--preset", "smoke", "--tasks", "gate", "--learners", request.param]
+    recipe.main(recipe.parse_config([*flags, "--out", str(out)]))
+    trained = torch.load(out / "checkpoint.pt", weights_only=True)["agent"]["current"]["agent"]
+    return request.param, out, trained
+
+
+def test_hpg_policy_acts_like_the_trained_learner(hpg_run):
+    from tensordict import TensorDict
+
+    from torchrl_hrl.envs import ShipSteeringEnv, ShipTask
+
+    learner, run, trained = hpg_run
+    if learner == "flat":
+        task = ShipTask(goal="gate", max_steps=300)  # the smoke preset's flat episodes
+        ships = ShipSteeringEnv(task=task, generator=torch.Generator().manual_seed(0))
+        env = policy_env(run / "policy.pt", ships)
+        policy = load_policy(run / "policy.pt", env)
+        td = env.reset(TensorDict(batch_size=[6]))
+        got = policy(td.clone())
+        # the trained weights over the tile coding policy_env added, acting greedily
+        want = (trained["policy"]["weight"][td["features"]]).sum(-1, keepdim=True)
+        assert torch.equal(got["action"], want)
+        return
+    modules = load_policy(run / "policy.pt")
+    for name, value in modules.state_dict().items():
+        group, key = name.split(".", 1)
+        assert torch.equal(value, trained["q" if group == "q" else "policies"][key])
+    with pytest.raises(ValueError, match="does not act step by step in an env"):
+        load_policy(run / "policy.pt", ShipSteeringEnv(task="gate"))
+
+
+def test_hpg_evaluation_equals_the_runs_final_one(hpg_run):
+    learner, run, _ = hpg_run
+    out = evaluate.main([str(run)])
+    key = f"eval/gate/{learner}/success"
+    row = [r for r in rows(run / "metrics.csv") if r.get(key, "") != ""][-1]
+    assert {k: v for k, v in out.items() if k.startswith("eval/")} == {
+        k: float(v) for k, v in row.items() if k.startswith("eval/")}
+
+
+def test_gasil_video_is_mujocos_rendering(gasil_run, tmp_path):
+    _, run = gasil_run
+    out = evaluate.main([str(run), "--video", str(tmp_path / "cheetah.gif"), "--video-every", "10"])
+    frames = iio.imread(tmp_path / "cheetah.gif", index=None)
+    # a 40-step episode rendered at steps 0, 10, ..., 40 (a GIF merges frames that look the same)
+    assert out["video_frames"] == 5 and 2 <= frames.shape[0] <= 5 and frames.shape[-1] == 3
+    assert frames[0].std() > 0 and not (frames[0] == frames[-1]).all()  # a picture, and it moves
+
+
+def test_hac_video_draws_the_point_task(hac_run, tmp_path):
+    _, run = hac_run
+    out = evaluate.main([str(run), "--video", str(tmp_path / "hac.gif"), "--video-every", "25"])
+    assert out["video_frames"] == 5  # a 100-step (10 x 10) episode at steps 0, 25, ..., 100
+    assert iio.imread(tmp_path / "hac.gif", index=None).shape[0] == 5

@@ -141,3 +141,40 @@ def test_finish_writes_the_summary(tmp_path):
     out = run.finish({"frames": 5})
     assert out == {"frames": 5, "seed": 3, "preset": "default"}
     assert (tmp_path / "run" / "summary.json").exists()
+
+
+def _parse_and_start(argv):
+    return Run.start("test", parse_preset_config(Config, PRESETS, argv))
+
+
+@pytest.mark.parametrize("logger", ["tensorboard", "wandb"])
+def test_a_logger_without_its_package_is_one_line_and_no_folder(tmp_path, monkeypatch, logger):
+    monkeypatch.setitem(sys.modules, logger, None)  # what Python does for a package that is absent
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        _parse_and_start(["--logger", logger, "--out", str(out)])
+    message = exc.value.code
+    assert isinstance(message, str) and "\n" not in message  # Python exits 1 with this line
+    assert message == (f"error: --logger {logger} needs the {logger} package: "
+                       f"pip install 'torchrl_hrl[{logger}]'")
+    assert not out.exists()
+
+
+def test_tensorboard_is_accepted_where_it_imports(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        pytest.skip("tensorboard is not installed here")
+    cfg = parse_preset_config(Config, PRESETS, ["--logger", "tensorboard", "--out", str(tmp_path)])
+    assert cfg.logger == "tensorboard"
+
+
+def test_an_unknown_logger_is_refused_before_a_folder_is_made(tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        _parse_and_start(["--logger", "foo", "--out", str(out)])
+    assert exc.value.code not in (0, None)
+    text = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert "invalid choice 'foo' for argument '--logger'" in text
+    assert "'csv', 'tensorboard', 'wandb'" in text
+    assert not out.exists()

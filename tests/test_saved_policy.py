@@ -194,3 +194,66 @@ def test_stochastic_actors_round_trip(tmp_path, low_kind):
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         expected = agent.policy(td.clone())
     torch.testing.assert_close(policy(td.clone())["action"], expected["action"])
+
+
+def ppo_on_normalised_point(num_envs=3):
+    """A PPO actor trained behind an ObservationNorm with uneven statistics."""
+    from torchrl.envs import Compose, ObservationNorm, RewardSum, TransformedEnv
+
+    from torchrl_hrl.ppo import make_ppo
+
+    norm = ObservationNorm(loc=torch.tensor([0.5, -1.0]), scale=torch.tensor([3.0, 0.25]),
+                           in_keys=["observation"], standard_normal=True)
+    env = TransformedEnv(PointNavEnv(batch_size=[num_envs]), Compose(RewardSum(), norm))
+    ppo = make_ppo(env.observation_spec, env.full_action_spec, num_cells=(8,))
+    return ppo, env
+
+
+def test_ppo_policy_carries_its_observation_normaliser(tmp_path):
+    from torchrl_hrl.saved_policy import observation_transforms, ppo_export
+
+    torch.manual_seed(0)
+    ppo, env = ppo_on_normalised_point()
+    facts = observation_transforms(env)
+    assert [f["type"] for f in facts] == ["ObservationNorm"]  # RewardSum changes nothing seen
+    export = ppo_export(ppo.actor, env, num_cells=(8,), recipe="gasil_mujoco")
+    path = save_policy(tmp_path / "policy.pt", export.policy, builder=export.builder,
+                       builder_kwargs=export.builder_kwargs, env_info=export.env_info)
+    acting = policy_env(path, PointNavEnv(batch_size=[3]))
+    env.set_seed(2)
+    acting.set_seed(2)
+    td = env.reset()
+    # the same normalised observations as the training env, so the same actions
+    torch.testing.assert_close(acting.reset()["observation"], td["observation"], rtol=0, atol=0)
+    policy = load_policy(path, acting)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        want = ppo.actor(td.clone())["action"]
+    assert torch.equal(policy(td.clone())["action"], want)
+    with pytest.raises(ValueError, match=r"observation_spec\['observation'\] differs.*policy_env"):
+        load_policy(path, PointNavEnv(batch_size=[4]))  # raw positions, not normalised ones
+
+
+def test_unknown_observation_transform_is_refused():
+    from torchrl_hrl.saved_policy import make_observation_transforms
+
+    with pytest.raises(ValueError, match="unknown observation transform 'CatFrames'"):
+        make_observation_transforms([{"type": "CatFrames", "in_keys": [], "out_keys": []}])
+
+
+def test_learner_modules_load_without_an_env_only(tmp_path):
+    from torchrl_hrl.envs import ShipSteeringEnv
+    from torchrl_hrl.hpg import make_hierarchical_ship_learner
+    from torchrl_hrl.saved_policy import hpg_export
+
+    learner = make_hierarchical_ship_learner("gate", top_tiles=(4, 4), low_tiles=(2, 2, 2, 2),
+                                             low_tilings=1,
+                                             generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        learner.q.table.normal_()
+    export = hpg_export(learner)
+    path = save_policy(tmp_path / "policy.pt", export.policy, builder=export.builder,
+                       builder_kwargs=export.builder_kwargs, env_info=export.env_info)
+    modules = load_policy(path)
+    assert torch.equal(modules["q"].table, learner.q.table)
+    with pytest.raises(ValueError, match="does not act step by step in an env"):
+        load_policy(path, ShipSteeringEnv(task="gate"))

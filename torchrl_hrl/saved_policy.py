@@ -14,10 +14,14 @@ Some policies keep acting state in env transforms, as TorchRL's own hierarchical
 goal is carried by ``GoalTransition`` and refreshed every ``c`` steps from ``StepCounter``'s
 count. Such a policy needs those transforms on the env it acts in: :func:`policy_env` adds them
 to a bare task env, and :func:`load_policy` refuses an env that lacks an entry the policy reads.
+The observation pre-processing a policy was trained behind (``DoubleToFloat``, ``ObservationNorm``
+with its statistics) travels the same way: :func:`observation_transforms` writes it down and
+:func:`policy_env` puts it back, so a loaded PPO or HAC policy sees the numbers it was trained on.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -28,7 +32,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
-from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, ObservationNorm, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
@@ -37,11 +41,17 @@ __all__ = [
     "ActingPolicy",
     "DeterministicPolicy",
     "PolicyExport",
+    "dqn_export",
+    "hac_export",
     "hiro_export",
+    "hpg_export",
     "load_policy",
+    "make_observation_transforms",
     "policy_env",
     "policy_info",
+    "observation_transforms",
     "policy_transforms",
+    "ppo_export",
     "register_builder",
     "save_policy",
     "spec_from_dict",
@@ -148,11 +158,12 @@ class ActingPolicy:
     """What a builder returns: the acting modules and the env transforms they read.
 
     Attributes:
-        policy: modules with the same parameters (names and shapes) as the trained policy.
+        policy: modules with the same parameters (names and shapes) as the trained policy: a
+            TorchRL policy, or plain modules that a learner's own loop runs (not stepped in an env).
         transforms: builds the env transforms the policy needs (``None``: a bare task env will do).
     """
 
-    policy: TensorDictModuleBase
+    policy: TensorDictModuleBase | torch.nn.Module
     transforms: Callable[[], Transform] | None = None
 
 
@@ -257,6 +268,253 @@ def hiro_export(agent, observation_spec: Composite, action_spec: Composite, *,
                   low_actor_kind=agent.low_actor_kind, high_actor_kind=agent.high_actor_kind)
     return PolicyExport(agent.policy, "hiro", kwargs,
                         {"observation_spec": observation_spec, "action_spec": action_spec},
+                        recipe=recipe)
+
+
+# ---------------------------------------------------------------------------------------------
+# observation pre-processing
+
+
+def _env_transforms(env: EnvBase) -> list[Transform]:
+    if not isinstance(env, TransformedEnv):
+        return []
+    return list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+
+
+def observation_transforms(env: EnvBase) -> list[dict[str, Any]]:
+    """The observation pre-processing of ``env`` as JSON facts, in order: its ``DoubleToFloat``
+    and ``ObservationNorm`` transforms (keys, and the normaliser's ``loc`` and ``scale``).
+
+    The other transforms of a training env (delayed or summed rewards, counters) do not change
+    what a policy sees; the builders add the acting-state transforms their policy reads.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import ObservationNorm, TransformedEnv
+        >>> from torchrl_hrl.envs import PointNavEnv
+        >>> env = TransformedEnv(PointNavEnv(batch_size=[2]), ObservationNorm(
+        ...     loc=0.0, scale=10.0, in_keys=["observation"], standard_normal=True))
+        >>> facts = observation_transforms(env)
+        >>> facts[0]["type"], facts[0]["scale"]
+        ('ObservationNorm', 10.0)
+        >>> type(make_observation_transforms(facts)[0]).__name__
+        'ObservationNorm'
+    """
+    facts = []
+    for t in _env_transforms(env):
+        keys = {"in_keys": list(t.in_keys), "out_keys": list(t.out_keys)}
+        if isinstance(t, DoubleToFloat):
+            facts.append({"type": "DoubleToFloat", **keys})
+        elif isinstance(t, ObservationNorm):
+            facts.append({"type": "ObservationNorm", "loc": t.loc.tolist(),
+                          "scale": t.scale.tolist(), "standard_normal": bool(t.standard_normal),
+                          **keys})
+    return facts
+
+
+def make_observation_transforms(facts: list[Mapping[str, Any]]) -> list[Transform]:
+    """The transforms :func:`observation_transforms` wrote down (the statistics exactly)."""
+    made = []
+    for f in facts:
+        keys = {"in_keys": f["in_keys"], "out_keys": f["out_keys"]}
+        if f["type"] == "DoubleToFloat":
+            made.append(DoubleToFloat(**keys))
+        elif f["type"] == "ObservationNorm":
+            made.append(ObservationNorm(loc=torch.tensor(f["loc"], dtype=torch.float32),
+                                        scale=torch.tensor(f["scale"], dtype=torch.float32),
+                                        standard_normal=f["standard_normal"], **keys))
+        else:
+            raise ValueError(f"unknown observation transform {f['type']!r} in a saved policy")
+    return made
+
+
+def _acting_env_info(env: EnvBase) -> dict[str, Any]:
+    """The task env's specs (what :func:`policy_env` takes) and the specs the policy acts on."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    processed = env.full_observation_spec
+    # the task env's own entries as the policy sees them (training transforms add other entries)
+    acting = Composite(shape=processed.shape, device=processed.device)
+    for key in base.full_observation_spec.keys(True, True):
+        acting[key] = processed[key]
+    return {"observation_spec": base.full_observation_spec, "action_spec": base.full_action_spec,
+            "acting_observation_spec": acting}
+
+
+def _hidden_sizes(module: torch.nn.Module) -> tuple[int, ...]:
+    """The hidden layer sizes of an MLP inside ``module`` (every Linear but the last)."""
+    linears = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+    return tuple(m.out_features for m in linears[:-1])
+
+
+@register_builder("ppo")
+def _build_ppo(*, observation_spec: Composite, action_spec: Composite,
+               observation_transforms: list, device: torch.device, **kwargs) -> ActingPolicy:
+    """The actor of :func:`~torchrl_hrl.ppo.make_ppo`, behind the observation pre-processing it
+    was trained with."""
+    from torchrl_hrl.ppo import make_ppo
+
+    ppo = make_ppo(observation_spec, action_spec, device=device, **kwargs)
+    facts = list(observation_transforms)
+    return ActingPolicy(ppo.actor, lambda: Compose(*make_observation_transforms(facts)))
+
+
+def ppo_export(actor: torch.nn.Module, env: TransformedEnv, *, num_cells: tuple[int, ...],
+               observation_key="observation", action_key="action",
+               recipe: str | None = None) -> PolicyExport:
+    """The export of a :func:`~torchrl_hrl.ppo.make_ppo` actor trained on ``env``.
+
+    ``env`` is the training env: a task env behind transforms. Its ``DoubleToFloat`` and
+    ``ObservationNorm`` (with the statistics at the time of the call) are saved, so
+    :func:`policy_env` rebuilds them on a bare task env.
+    """
+    kwargs = dict(observation_spec=env.observation_spec, action_spec=env.full_action_spec,
+                  num_cells=tuple(num_cells), observation_key=observation_key,
+                  action_key=action_key, observation_transforms=observation_transforms(env))
+    return PolicyExport(actor, "ppo", kwargs, _acting_env_info(env), recipe=recipe)
+
+
+@register_builder("hac")
+def _build_hac(*, observation_spec: Composite, action_spec: Composite,
+               observation_transforms: list, device: torch.device, **kwargs) -> ActingPolicy:
+    """HAC's policy of :func:`~torchrl_hrl.hac.make_hac`; its transforms are the observation
+    pre-processing and the :class:`~torchrl_hrl.hac.HACLevelEpisodes` that carries the levels."""
+    from torchrl_hrl.hac import make_hac
+
+    agent = make_hac(observation_spec, action_spec, batch_size=1, buffer_size=1, device=device,
+                     **kwargs)
+    facts = list(observation_transforms)
+
+    def transforms() -> Compose:
+        return Compose(*make_observation_transforms(facts), agent.make_transform())
+
+    return ActingPolicy(agent.policy, transforms)
+
+
+def hac_export(agent, env: TransformedEnv, *, recipe: str | None = None) -> PolicyExport:
+    """The export of a :class:`~torchrl_hrl.hac.HAC` that ``make_hac`` built for ``env``.
+
+    ``env`` is the training env (the task env, its observation pre-processing and the agent's
+    transform). The levels' layout is read from ``agent.transform``, the hidden sizes and the
+    exploration settings from ``agent.policy``; the action boxes and noise are buffers of the
+    policy, saved with its state dict.
+    """
+    t, policy = agent.transform, agent.policy
+    top = policy.num_levels - 1
+    # make_hac checks subgoal_low < subgoal_high; with one level there is no subgoal box
+    sub_low = policy.get_buffer("low1").tolist() if top > 0 else -1.0
+    sub_high = policy.get_buffer("high1").tolist() if top > 0 else 1.0
+    kwargs = dict(
+        observation_spec=env.observation_spec, action_spec=env.full_action_spec,
+        num_levels=t.num_levels, horizon=t.horizon, end_goal_dims=list(t.end_goal_dims),
+        subgoal_dims=list(t.subgoal_dims), end_threshold=t.end_threshold.tolist(),
+        subgoal_threshold=t.subgoal_threshold.tolist(), subgoal_low=sub_low, subgoal_high=sub_high,
+        end_goal=None if t.end_goal is None else t.end_goal.tolist(), end_goal_key=t.end_goal_key,
+        observation_key=t.observation_key, action_key=t.action_key, goal_key=t.goal_key,
+        state_key=t.state_key, num_cells=_hidden_sizes(policy.actors[0]),
+        random_action_prob=policy.random_action_prob, subgoal_test_prob=policy.subgoal_test_prob,
+        observation_transforms=observation_transforms(env))
+    return PolicyExport(policy, "hac", kwargs, _acting_env_info(env), recipe=recipe)
+
+
+@register_builder("hdqn")
+def _build_hdqn(*, observation_spec: Composite, action_spec: TensorSpec, device: torch.device,
+                **kwargs) -> ActingPolicy:
+    """h-DQN's meta-controller and controller (:func:`~torchrl_hrl.hdqn.make_hdqn`); their
+    transforms are :func:`~torchrl_hrl.hdqn.hdqn_transforms` (episode start, goal reached, the
+    option bookkeeping that :class:`~torchrl_hrl.transforms.goal_reached.OptionTracker` keeps)."""
+    from torchrl_hrl.hdqn import hdqn_transforms, make_hdqn
+
+    agent = make_hdqn(observation_spec, action_spec, batch_size=1, meta_batch_size=1,
+                      buffer_size=1, meta_buffer_size=1, device=device, **kwargs)
+    keys = {k: kwargs[k] for k in ("observation_key", "goal_key") if k in kwargs}
+    return ActingPolicy(agent.policy, lambda: hdqn_transforms(**keys))
+
+
+@register_builder("flat_dqn")
+def _build_flat_dqn(*, observation_spec: Composite, action_spec: TensorSpec, device: torch.device,
+                    **kwargs) -> ActingPolicy:
+    """The Q-network and its epsilon-greedy module of :func:`~torchrl_hrl.hdqn.make_flat_dqn`."""
+    from torchrl_hrl.hdqn import make_flat_dqn
+
+    agent = make_flat_dqn(observation_spec, action_spec, batch_size=1, buffer_size=1,
+                          device=device, **kwargs)
+    return ActingPolicy(agent.policy)
+
+
+def dqn_export(agent, env: TransformedEnv, *, num_cells: tuple[int, ...],
+               recipe: str | None = None) -> PolicyExport:
+    """The export of an h-DQN (:func:`~torchrl_hrl.hdqn.make_hdqn`) or flat DQN
+    (:func:`~torchrl_hrl.hdqn.make_flat_dqn`) agent built from ``env``'s specs with these hidden
+    sizes and the default keys but the env's action and reward keys."""
+    from torchrl_hrl.hdqn import HDQNAgent
+
+    builder = "hdqn" if isinstance(agent, HDQNAgent) else "flat_dqn"
+    kwargs = dict(observation_spec=env.full_observation_spec, action_spec=env.action_spec,
+                  num_cells=tuple(num_cells), action_key=env.action_key, reward_key=env.reward_key)
+    return PolicyExport(agent.policy, builder, kwargs, _acting_env_info(env), recipe=recipe)
+
+
+def _ship_task(task: Mapping[str, Any]):
+    from torchrl_hrl.envs.ship_steering import ShipTask
+
+    return ShipTask(**task)
+
+
+@register_builder("hpg_flat")
+def _build_hpg_flat(*, task: Mapping[str, Any], device: torch.device, **kwargs) -> ActingPolicy:
+    """The flat ship-steering learner's Gaussian linear policy
+    (:func:`~torchrl_hrl.hpg.make_flat_ship_learner`) and the tile coding it reads."""
+    from torchrl_hrl.hpg import make_flat_ship_learner
+
+    learner = make_flat_ship_learner(_ship_task(task), device=device, **kwargs)
+    return ActingPolicy(learner.policy, learner.env.transform.clone)
+
+
+@register_builder("hpg_hierarchical")
+def _build_hpg_hierarchical(*, task: Mapping[str, Any], device: torch.device,
+                            **kwargs) -> ActingPolicy:
+    """The hierarchical ship-steering learner's acting modules
+    (:func:`~torchrl_hrl.hpg.make_hierarchical_ship_learner`): ``q``, the top level's
+    Q-table over subtask calls, and ``subtasks``, the subtasks' Gaussian linear policies. The
+    top level is a semi-MDP over whole subtask calls, not a policy stepped in an env."""
+    from torchrl_hrl.hpg import make_hierarchical_ship_learner
+
+    learner = make_hierarchical_ship_learner(_ship_task(task), device=device, **kwargs)
+    return ActingPolicy(torch.nn.ModuleDict({"q": learner.q, "subtasks": learner.policies}))
+
+
+def hpg_export(agent, *, recipe: str | None = None) -> PolicyExport:
+    """The export of a ship-steering learner of :mod:`torchrl_hrl.hpg` (flat or hierarchical).
+
+    The task, tilings and the subtasks are read from ``agent``; the settings that only shape
+    learning (step sizes, epsilon, batch sizes) are left out. A flat learner loads as a TorchRL
+    policy over ``ShipSteeringEnv`` (:func:`policy_env` adds its ``TileCoding``); a hierarchical
+    one loads as its ``q`` and ``subtasks`` modules, for
+    :class:`~torchrl_hrl.hpg.HierarchicalShipLearner`'s own loop.
+    """
+    from torchrl_hrl.envs.ship_steering import ShipSteeringEnv
+    from torchrl_hrl.hpg import FlatShipLearner
+
+    task = dataclasses.asdict(agent.task)
+    if isinstance(agent, FlatShipLearner):
+        coder, policy = agent.env.transform.coder, agent.policy
+        kwargs = dict(task=task, tiles=tuple(coder.num_tiles), num_tilings=coder.num_tilings,
+                      min_std=policy.min_std, learn_std=policy.std.requires_grad)
+        env = agent.env.base_env
+        specs = {"observation_spec": env.full_observation_spec, "action_spec": env.full_action_spec}
+        return PolicyExport(policy, "hpg_flat", kwargs, specs, recipe=recipe)
+    low_coder = next(t.coder for t in agent.call_env.transform if hasattr(t, "coder"))
+    first = agent.policies[0]
+    kwargs = dict(task=task, subtasks=tuple(agent.subtask_names), num_distances=agent.num_distances,
+                  max_calls=agent.max_calls, top_tiles=tuple(agent.top_coder.num_tiles),
+                  top_tilings=agent.top_coder.num_tilings, low_tiles=tuple(low_coder.num_tiles),
+                  low_tilings=low_coder.num_tilings,
+                  low_max_steps=agent.call_env.base_env.task.max_steps,
+                  min_std=first.min_std, learn_std=first.std.requires_grad)
+    env = ShipSteeringEnv(task=agent.task)
+    return PolicyExport(torch.nn.ModuleDict({"q": agent.q, "subtasks": agent.policies}),
+                        "hpg_hierarchical", kwargs, {"observation_spec": env.full_observation_spec,
+                                                     "action_spec": env.full_action_spec},
                         recipe=recipe)
 
 
@@ -379,9 +637,13 @@ def _element_facts(spec: TensorSpec, batch_dims: int) -> dict[str, Any]:
     return facts
 
 
-def _check_env_specs(env: EnvBase, env_info: Mapping[str, Any]) -> None:
+def _check_env_specs(env: EnvBase, env_info: Mapping[str, Any], *, acting: bool = False) -> None:
+    """``env``'s specs against the task env's; with ``acting``, against the specs the policy acts
+    on (after its observation pre-processing) where the file holds them."""
     for name in ("observation_spec", "action_spec"):
-        saved: Composite = env_info[name]
+        behind = acting and f"acting_{name}" in env_info
+        saved: Composite = env_info[f"acting_{name}" if behind else name]
+        hint = " (a policy trained behind observation transforms acts in policy_env(path, env))"
         actual: Composite = getattr(env, f"full_{name}")
         keys = actual.keys(True, True)
         for key in saved.keys(True, True):
@@ -392,7 +654,7 @@ def _check_env_specs(env: EnvBase, env_info: Mapping[str, Any]) -> None:
             got = _element_facts(actual[key], actual.ndim)
             if want != got:
                 raise ValueError(f"the env's {name}[{key!r}] differs from the one the policy was trained "
-                                 f"with: saved {want}, env {got}")
+                                 f"with: saved {want}, env {got}{hint if behind else ''}")
 
 
 def _needed_keys(policy: TensorDictModuleBase, env: EnvBase) -> list:
@@ -472,7 +734,7 @@ class DeterministicPolicy(TensorDictModuleBase):
 
 
 def load_policy(path: str | Path, env: EnvBase | None = None, device: torch.device | str = "cpu",
-                *, deterministic: bool = True) -> TensorDictModuleBase:
+                *, deterministic: bool = True) -> TensorDictModuleBase | torch.nn.Module:
     """The saved policy as a TorchRL policy that acts on ``env``'s tensordicts.
 
     Args:
@@ -480,23 +742,35 @@ def load_policy(path: str | Path, env: EnvBase | None = None, device: torch.devi
             folder).
         env (EnvBase, optional): the env it will act in; its specs are checked against the saved
             ones, and it must hold every entry the policy reads. A policy that keeps acting state
-            in env transforms (HIRO) needs the env :func:`policy_env` returns.
+            in env transforms (HIRO, HAC) or was trained behind observation pre-processing (PPO)
+            needs the env :func:`policy_env` returns (or the recipe's own env).
         device: where the modules live.
 
     Keyword Args:
         deterministic (bool): act greedily whatever the caller's exploration type (default); with
             ``False`` the policy explores as in training unless the caller turns exploration off.
 
+    Returns:
+        a TorchRL policy; for a learner that is not stepped in an env (the hierarchical ship
+        steering learner) its acting modules, in eval mode.
+
     Raises:
         FileNotFoundError: no file at ``path``.
         ValueError: a file that is not a saved policy, an env whose specs differ (the message
-            names the key), or an env that lacks an entry the policy reads.
+            names the key), an env that lacks an entry the policy reads, or an env for a policy
+            that is not stepped in one.
     """
     device = torch.device(device)
     data = _read(path)
     if env is not None:
-        _check_env_specs(env, _decode(data["env_info"], torch.device("cpu")))
+        _check_env_specs(env, _decode(data["env_info"], torch.device("cpu")), acting=True)
     policy = _build(data, device).policy.eval()
+    if not isinstance(policy, TensorDictModuleBase):
+        if env is not None:
+            raise ValueError(f"the {data['builder']!r} policy does not act step by step in an env "
+                             "(it holds the modules its learner's own loop runs): load it with "
+                             "env=None")
+        return policy
     if env is not None:
         missing = _needed_keys(policy, env)
         if missing:
