@@ -186,15 +186,12 @@ def evaluate_hac(module: ModuleType, cfg, path: Path) -> Evaluation:
     env = policy_env(path, module.make_base_env(cfg, cfg.eval_episodes).base_env)
     agent = dataclasses.replace(module.make_agent(cfg, module.make_base_env(cfg, 1), "cpu"),
                                 policy=load_policy(path, env))
-    env.set_seed(10_000_000 + 1000 * cfg.seed)
-    out = agent.evaluate(env)
-    metrics = {"eval/success": out["success"].float().mean().item(),
-               "eval/steps": out["steps"].float().mean().item()}
+    metrics = module.evaluate(agent, env, cfg)
     if cfg.env != "point":
         return Evaluation(metrics)
     # One episode from the first evaluation start, in the arena's units (the policy's are scaled).
     env = policy_env(path, module.make_base_env(cfg, 1).base_env)
-    env.set_seed(10_000_000 + 1000 * cfg.seed)
+    env.set_seed(module.EVAL_SEED_BASE + 1000 * cfg.seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         episode = env.rollout(module.horizon(cfg) ** cfg.levels, agent.policy)[0]
     norm = next(f for f in policy_info(path)["builder_kwargs"]["observation_transforms"]

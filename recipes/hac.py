@@ -92,6 +92,8 @@ TASKS = {
     "point": dict(horizon={2: 10, 3: 5}, end_goal=None, end_threshold=(0.0707, 0.0707),
                   end_goal_dims=[0, 1], subgoal_dims=[0, 1], subgoal_threshold=(0.05, 0.05)),
 }
+#: Evaluation starts: the env seeded with this plus 1000 * seed, the same at every evaluation.
+EVAL_SEED_BASE = 10_000_000
 
 PRESETS = {
     "default": {},
@@ -157,6 +159,13 @@ def make_agent(cfg: Config, env: EnvBase, device: torch.device) -> HAC:
     )
 
 
+def evaluate(agent, eval_env, cfg: Config) -> dict[str, float]:
+    """A deterministic HAC episode per env of ``eval_env``, from the same seeded starts each time."""
+    eval_env.set_seed(EVAL_SEED_BASE + 1000 * cfg.seed)
+    out = agent.evaluate(eval_env)
+    return {"eval/success": out["success"].float().mean().item(),
+            "eval/steps": out["steps"].float().mean().item()}
+
 def main(cfg: Config) -> dict:
     run = Run.start("hac", cfg)
     env = make_base_env(cfg, cfg.num_envs)
@@ -186,15 +195,10 @@ def main(cfg: Config) -> dict:
                         if k.endswith(("loss_value", "loss_actor"))})
         return metrics
 
-    def evaluate(st: LoopState) -> dict[str, float]:
-        eval_env.set_seed(10_000_000 + 1000 * cfg.seed)  # the same starts at every evaluation
-        out = agent.evaluate(eval_env)
-        return {"eval/success": out["success"].float().mean().item(),
-                "eval/steps": out["steps"].float().mean().item()}
-
     state = train(collector, agent, step, run=run, state=state, total_frames=cfg.total_frames,
                   eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every,
-                  evaluate=evaluate, policy=hac_export(agent, env, recipe="hac"),
+                  evaluate=lambda st: evaluate(agent, eval_env, cfg),
+                  policy=hac_export(agent, env, recipe="hac"),
                   desc=f"hac {cfg.env} k={cfg.levels}",
                   show=("eval/success",))
 
