@@ -26,6 +26,7 @@ from torchrl_hrl.envs.ant_maze import (
     AntPushEnv,
     plot_task,
 )
+from torchrl_hrl.envs.delayed_choice import DelayedChoiceEnv
 from torchrl_hrl.envs.point_nav import U_MAZE, PointNavEnv, maze_walls
 from torchrl_hrl.envs.ship_steering import ShipSteeringEnv, ShipTask
 from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_expected_reward
@@ -59,6 +60,7 @@ __all__ = [
     "AntMazeEnv",
     "AntMazeTaskEnv",
     "AntPushEnv",
+    "DelayedChoiceEnv",
     "PointNavEnv",
     "ShipSteeringEnv",
     "ShipTask",

@@ -10,6 +10,7 @@ from torchrl_hrl.transforms.discriminator_reward import (
 from torchrl_hrl.transforms.goal_correction import OffPolicyGoalCorrection
 from torchrl_hrl.transforms.goal_reached import GoalReached, OptionTracker, goal_equals
 from torchrl_hrl.transforms.goal_transition import GoalTransition
+from torchrl_hrl.transforms.ig_credit import IGCreditDecomposition, ReturnPredictor
 from torchrl_hrl.transforms.intrinsic_reward import IntrinsicReward
 from torchrl_hrl.transforms.tile_coding import TileCoder, TileCoding
 
@@ -19,9 +20,11 @@ __all__ = [
     "DiscriminatorReward",
     "GoalReached",
     "GoalTransition",
+    "IGCreditDecomposition",
     "IntrinsicReward",
     "OffPolicyGoalCorrection",
     "OptionTracker",
+    "ReturnPredictor",
     "TileCoder",
     "TileCoding",
     "goal_equals",
