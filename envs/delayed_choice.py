@@ -35,15 +35,15 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.data import Bounded, Composite, Unbounded
 
+from torchrl_hrl._batched_env import BatchedTorchEnv
 from torchrl_hrl._checks import check_positive_int
 
 __all__ = ["DelayedChoiceEnv"]
 
 
-class DelayedChoiceEnv(EnvBase):
+class DelayedChoiceEnv(BatchedTorchEnv):
     """The delayed choice, batched over ``batch_size`` envs.
 
     Args:
@@ -84,14 +84,13 @@ class DelayedChoiceEnv(EnvBase):
         wrong_reward: float = 0.0,
         device: str | torch.device = "cpu",
     ):
-        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        super().__init__(batch_size, device)
         self.episode_length = check_positive_int(episode_length, "episode_length")
         if episode_length < 2:
             raise ValueError(f"episode_length must be >= 2 (a delay), got {episode_length}")
         self.action_dim = check_positive_int(action_dim, "action_dim")
         self.correct_reward, self.wrong_reward = float(correct_reward), float(wrong_reward)
         bs = self.batch_size
-        flag = Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(
             observation=Bounded(-1.0, 1.0, shape=(*bs, 2), device=self.device),
             cue=Bounded(-1.0, 1.0, shape=(*bs, 1), device=self.device),
@@ -100,12 +99,9 @@ class DelayedChoiceEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*bs, self.action_dim), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
-        self.full_done_spec = Composite(done=flag.clone(), terminated=flag.clone(),
-                                        truncated=flag.clone(), shape=bs)
         self._cue = torch.ones(bs, device=self.device)
         self._choice = torch.zeros(bs, device=self.device)
         self._steps = torch.zeros(bs, dtype=torch.long, device=self.device)
-        self._generator = torch.Generator(device=self.device)
         self._set_seed(0)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -119,18 +115,12 @@ class DelayedChoiceEnv(EnvBase):
         obs = torch.stack([torch.where(first, self._cue, torch.zeros_like(self._cue)),
                            self._steps.float() / self.episode_length], -1)
         ended = (self._steps >= self.episode_length).unsqueeze(-1)
-        out = TensorDict(observation=obs, cue=self._cue.unsqueeze(-1).clone(),
-                         choice=self._choice.unsqueeze(-1).clone(), done=ended.clone(),
-                         terminated=ended, truncated=torch.zeros_like(ended),
-                         batch_size=self.batch_size, device=self.device)
-        if reward is not None:
-            out["reward"] = reward
-        return out
+        return self._output(ended, torch.zeros_like(ended), reward, observation=obs,
+                            cue=self._cue.unsqueeze(-1).clone(),
+                            choice=self._choice.unsqueeze(-1).clone())
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = (torch.ones(self.batch_size, dtype=torch.bool, device=self.device) if mask is None
-                else mask.reshape(self.batch_size))
+        mask = self._reset_mask(tensordict)
         coin = torch.rand(self.batch_size, generator=self._generator, device=self.device) < 0.5
         self._cue = torch.where(mask, coin.float() * 2 - 1, self._cue)
         self._choice = torch.where(mask, torch.zeros_like(self._choice), self._choice)

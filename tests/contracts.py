@@ -110,9 +110,14 @@ def without_next(key: NestedKey) -> NestedKey:
 
 
 def declared(key: NestedKey, out_keys: Sequence[NestedKey]) -> bool:
-    """Whether ``key`` (at the root or under ``"next"``) is, or lies under, one of ``out_keys``."""
-    parts = as_tuple(without_next(key))
-    return any(parts[: len(as_tuple(k))] == as_tuple(k) for k in out_keys)
+    """Whether ``key`` is, or lies under, one of ``out_keys``.
+
+    An env transform's out key names its entry at the root and under ``"next"``; one that starts
+    with ``"next"`` (a replay-buffer transform's full key, as TorchRL's ``Reward2GoTransform``
+    takes) names that entry alone.
+    """
+    candidates = (as_tuple(key), as_tuple(without_next(key)))
+    return any(p[: len(as_tuple(k))] == as_tuple(k) for k in out_keys for p in candidates)
 
 
 def assert_entries_equal(

@@ -8,6 +8,7 @@ observation, a continuous action ``"azione"`` and a reward), next to done flags 
 
 from __future__ import annotations
 
+import pytest
 import torch
 from contracts import (
     LAYOUTS,
@@ -19,6 +20,7 @@ from contracts import (
     ReplayBufferTransformContract,
     against_flat,
     as_tuple,
+    assert_entries_equal,
     nest_env,
     nested_under,
     parametrize_layouts,
@@ -32,7 +34,12 @@ from torchrl.envs import EnvBase, TensorDictPrimer
 from torchrl.modules import MLP, QValueModule
 from torchrl.testing.mocking_classes import MultiKeyCountingEnv
 
-from torchrl_hrl.envs import PointNavEnv, ShipSteeringEnv, StochasticDecisionEnv
+from torchrl_hrl.envs import (
+    DelayedChoiceEnv,
+    PointNavEnv,
+    ShipSteeringEnv,
+    StochasticDecisionEnv,
+)
 from torchrl_hrl.envs.ship_steering import TASKS
 from torchrl_hrl.hac import HACLevelEpisodes
 from torchrl_hrl.hpg import TopLevelFrame
@@ -46,6 +53,7 @@ from torchrl_hrl.transforms import (
     DiscriminatorReward,
     GoalReached,
     GoalTransition,
+    IGCreditDecomposition,
     IntrinsicReward,
     OffPolicyGoalCorrection,
     OptionTracker,
@@ -532,6 +540,132 @@ class TestOffPolicyGoalCorrection(ReplayBufferOnlyContract):
             expected = flat.get(name)
             got = other.get(self.key(layout, *name))
             torch.testing.assert_close(got.reshape(expected.shape), expected)
+
+
+class CumulativeScore(torch.nn.Module):
+    """A fixed causal return predictor: the prediction after step ``t`` is
+    ``sum_{s <= t} tanh(w . x_s)``, deterministic and without parameters to train."""
+
+    def __init__(self, weight: torch.Tensor):
+        super().__init__()
+        self.register_buffer("weight", weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(x @ self.weight).cumsum(1).unsqueeze(-1)
+
+
+class TestIGCreditDecomposition(ReplayBufferOnlyContract):
+    """Two rows of six frames holding three whole episodes (lengths 3, 3 and 6); per step two
+    observation and two action features. Grouped: two agents, each holding one of the two
+    observation and action features and half the reward, so the flattened group entries and the
+    team's summed reward are the flat ones."""
+
+    ROWS, T = 2, 6
+    WEIGHT = torch.tensor([0.5, -0.3, 0.8, 0.2])
+
+    def make_env(self, layout, batch_size=()):
+        return DelayedChoiceEnv(batch_size=batch_size, episode_length=3, action_dim=2)
+
+    def prefix(self, layout) -> tuple[str, ...]:
+        return {"flat": (), "nested": ("nested",), "grouped": ("agents",)}[layout]
+
+    def key(self, layout, *name) -> NestedKey:
+        return unravel_key((*self.prefix(layout), *name))
+
+    def credit_key(self, layout) -> NestedKey:
+        # The credit is one number per frame: the team's, next to the shared done flags.
+        return "credit_reward" if layout == "grouped" else self.key(layout, "credit_reward")
+
+    def make_transform(self, layout, **overrides):
+        kwargs = {
+            "reward_key": self.key(layout, "reward"),
+            # Grouped: the done flags are shared by the agents, at the root.
+            "done_key": "done" if layout == "grouped" else self.key(layout, "done"),
+            "out_key": self.credit_key(layout),
+        }
+        return IGCreditDecomposition(
+            [self.key(layout, "observation"), self.key(layout, "action")],
+            4,
+            predictor=CumulativeScore(self.WEIGHT),
+            n_steps=16,
+            **{**kwargs, **overrides},
+        )
+
+    def flat_transitions(self) -> TensorDict:
+        gen = torch.Generator().manual_seed(0)
+        shape = (self.ROWS, self.T)
+        done = torch.zeros(*shape, 1, dtype=torch.bool)
+        done[0, [2, 5]] = True
+        done[1, 5] = True
+        reward = torch.where(done, torch.randn(*shape, 1, generator=gen), 0.0)
+        return TensorDict(
+            observation=torch.randn(*shape, 2, generator=gen),
+            action=torch.rand(*shape, 2, generator=gen) * 2 - 1,
+            next=TensorDict(reward=reward, done=done, batch_size=shape),
+            batch_size=shape,
+        )
+
+    def make_transitions(self, layout):
+        flat = self.flat_transitions()
+        shape = flat.batch_size
+        if layout == "flat":
+            return flat
+        if layout == "nested":
+            return TensorDict(
+                nested=flat.exclude("next"),
+                next=TensorDict(nested=flat["next"], batch_size=shape),
+                batch_size=shape,
+            )
+        agents = TensorDict(
+            observation=flat["observation"].unsqueeze(-1),
+            action=flat["action"].unsqueeze(-1),
+            batch_size=[*shape, 2],
+        )
+        half = (flat["next", "reward"] / 2).unsqueeze(-2).expand(*shape, 2, 1).clone()
+        return TensorDict(
+            agents=agents,
+            next=TensorDict(
+                agents=TensorDict(reward=half, batch_size=[*shape, 2]),
+                done=flat["next", "done"],
+                batch_size=shape,
+            ),
+            batch_size=shape,
+        )
+
+    def outputs(self, layout):
+        return [next_of(self.credit_key(layout))]
+
+    def malformed_keys(self):
+        return {"reward_key": 3, "done_key": ("next", 1), "out_key": ""}
+
+    def test_credit_leaves_the_input_untouched(self, layout):
+        data = self.make_transitions(layout)
+        before = data.clone()
+        credit = self.make_transform(layout).credit(data)
+        assert credit.shape == (self.ROWS, self.T, 1)
+        assert sorted(data.keys(True, True), key=str) == sorted(before.keys(True, True), key=str)
+        assert_entries_equal(before, data, lambda key: False, "credit")
+
+    def test_missing_input_refused(self, layout):
+        """Data without one of the transform's keys: an error naming the key, nothing written."""
+        out = next_of(self.credit_key(layout))
+        for argument, key in (
+            ("in_keys", self.key(layout, "observation")),
+            ("reward_key", next_of(self.key(layout, "reward"))),
+        ):
+            data = self.make_transitions(layout).exclude(key)
+            with pytest.raises(ValueError, match=argument):
+                self.make_transform(layout)(data)
+            assert out not in data.keys(True, True), f"credit written without {key!r}"
+
+    @against_flat
+    def test_layout_gives_the_flat_values(self, layout):
+        flat = self.make_transform("flat")(self.flat_transitions())
+        other = self.make_transform(layout)(self.make_transitions(layout))
+        torch.testing.assert_close(
+            other.get(next_of(self.credit_key(layout))),
+            flat.get(("next", "credit_reward")),
+        )
 
 
 # ================================================================ losses
