@@ -1,9 +1,11 @@
-"""What the recipe and benchmark tests share: import a script, run a recipe, read its metrics."""
+"""What the recipe and benchmark tests share: import a script, build a tiny config, run a recipe,
+read its metrics, and the checks every recipe passes (smoke run, same-seed runs, resume)."""
 
 from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -48,10 +50,14 @@ def cli_flags(overrides: dict) -> list[str]:
     return args
 
 
-def run_smoke(name: str, out, *extra: str, timeout: int = 300) -> None:
-    """Run ``recipes/<name>.py --preset smoke --out OUT`` as a user does, in a fresh process."""
-    subprocess.run([sys.executable, str(RECIPES / f"{name}.py"), "--preset", "smoke", "--out", str(out), *extra],
-                   check=True, timeout=timeout)
+def run_smoke(name: str, out, *files: str, timeout: int = 300) -> dict:
+    """Run ``recipes/<name>.py --preset smoke --out OUT`` as a user does, in a fresh process; check
+    that the run folder holds what every run writes and ``files``; return its summary.json."""
+    command = [sys.executable, str(RECIPES / f"{name}.py"), "--preset", "smoke", "--out", str(out)]
+    subprocess.run(command, check=True, timeout=timeout)
+    for file in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", *files):
+        assert (out / file).exists(), file
+    return json.loads((out / "summary.json").read_text())
 
 
 def rows(path) -> list[dict[str, str]]:
@@ -63,3 +69,47 @@ def rows(path) -> list[dict[str, str]]:
 def without_time(rs: list[dict[str, str]]) -> list[dict[str, str]]:
     """Rows without their ``time/`` columns (wall-clock values differ between identical runs)."""
     return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
+
+
+def tiny_config(recipe, **defaults):
+    """``tiny(out, **overrides)``: ``recipe``'s config for ``--preset smoke --out OUT`` with
+    ``defaults`` then ``overrides`` as flags (spelled by :func:`cli_flags`)."""
+
+    def tiny(out, **overrides):
+        flags = cli_flags({**defaults, **overrides})
+        return recipe.parse_config(["--preset", "smoke", "--out", str(out), *flags])
+
+    return tiny
+
+
+def same_seed_runs(recipe, tiny, tmp_path, **overrides) -> tuple[dict, dict]:
+    """Two runs with the same settings (folders a and b): check that their metrics.csv rows are
+    equal but for the wall-clock columns, and return both summaries."""
+    a = recipe.main(tiny(tmp_path / "a", **overrides))
+    b = recipe.main(tiny(tmp_path / "b", **overrides))
+    a_rows, b_rows = rows(tmp_path / "a" / "metrics.csv"), rows(tmp_path / "b" / "metrics.csv")
+    assert without_time(a_rows) == without_time(b_rows)
+    return a, b
+
+
+def assert_seed_decides(recipe, tiny, tmp_path, key: str) -> None:
+    """The same seed twice: the same metrics.csv rows (but for time) and ``summary[key]``; seed 1:
+    another ``summary[key]``."""
+    a, b = same_seed_runs(recipe, tiny, tmp_path)
+    assert a[key] == b[key]
+    c = recipe.main(tiny(tmp_path / "c", seed=1))
+    assert c[key] != a[key]
+
+
+def resumed(recipe, tiny, out, first_frames: int, total_frames: int, **overrides):
+    """Run to ``first_frames``, then ``--resume`` to ``total_frames``: check that the resumed run
+    reports ``total_frames`` and keeps the first run's rows as they were (new columns may appear,
+    empty there); return its summary and its metrics.csv rows."""
+    recipe.main(tiny(out, total_frames=first_frames, **overrides))
+    first = rows(out / "metrics.csv")
+    summary = recipe.main(tiny(out, total_frames=total_frames, resume=True, **overrides))
+    after = rows(out / "metrics.csv")
+    assert summary["frames"] == total_frames
+    kept = [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)]
+    assert kept == first
+    return summary, after

@@ -2,30 +2,20 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
-from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
+from recipes_util import assert_seed_decides, load_recipe, resumed, rows, run_smoke, tiny_config
 
 recipe = load_recipe("gasil_mujoco")
-
-
-def tiny(out, **overrides):
-    args = ["--preset", "smoke", "--out", str(out), "--total-frames", "1024", "--frames-per-batch", "512",
-            "--num-envs", "2", "--max-episode-steps", "100", "--eval-every", "512", "--checkpoint-every", "512",
-            "--obs-norm-steps", "50", "--disc-updates", "2", "--epochs", "1"]
-    args += cli_flags(overrides)
-    return recipe.parse_config(args)
+tiny = tiny_config(recipe, total_frames=1024, frames_per_batch=512, num_envs=2,
+                   max_episode_steps=100, eval_every=512, checkpoint_every=512, obs_norm_steps=50,
+                   disc_updates=2, epochs=1)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run (PPO + GASIL on delayed HalfCheetah), as a user runs it."""
     out = tmp_path / "smoke"
-    run_smoke("gasil_mujoco", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "demos.pt", "learning_curve.png"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("gasil_mujoco", out, "demos.pt", "learning_curve.png")
     assert summary["frames"] == 3072 and summary["method"] == "gasil"
     assert summary["wall_seconds"] > 0 and "eval/return" in summary
     cols = rows(out / "metrics.csv")[-1]
@@ -51,22 +41,11 @@ def test_ppo_demos_then_gail(tmp_path):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a"))
-    b = recipe.main(tiny(tmp_path / "b"))
-    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
-    assert a["eval/return"] == b["eval/return"]
-    c = recipe.main(tiny(tmp_path / "c", seed=1))
-    assert c["eval/return"] != a["eval/return"]
+    assert_seed_decides(recipe, tiny, tmp_path, "eval/return")
 
 
 def test_resume_continues_frames_and_metrics(tmp_path):
-    out = tmp_path / "run"
-    recipe.main(tiny(out, total_frames=512))
-    first = rows(out / "metrics.csv")
-    summary = recipe.main(tiny(out, total_frames=1024, resume=True))
-    after = rows(out / "metrics.csv")
-    assert summary["frames"] == 1024
-    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
+    _, after = resumed(recipe, tiny, tmp_path / "run", 512, 1024)
     assert [float(r["frames"]) for r in after] == [512.0, 1024.0]
 
 

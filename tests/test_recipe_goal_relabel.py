@@ -2,32 +2,24 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 
 import pytest
 import torch
-from recipes_util import load_recipe, rows, run_smoke, without_time
+from recipes_util import load_recipe, rows, run_smoke, same_seed_runs, tiny_config, without_time
 
 torch.set_num_threads(1)
 recipe = load_recipe("goal_relabel")
-
-
-def tiny(out, *extra):
-    """A 5x5 arena with 25-step episodes: 200 frames per collector batch."""
-    return recipe.parse_config(["--preset", "smoke", "--out", str(out), "--arena", "5", "--max-steps", "25",
-                                "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "200",
-                                "--eval-episodes", "10", *extra])
+# A 5x5 arena with 25-step episodes: 200 frames per collector batch.
+tiny = tiny_config(recipe, arena=5, max_steps=25, total_frames=400, warmup_frames=200,
+                   eval_every=200, eval_episodes=10)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    run_smoke("goal_relabel", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "success_vs_frames.png"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("goal_relabel", out, "success_vs_frames.png")
     for method in ("td3_her", "gcsl", "td3"):
         assert summary[f"{method}/frames"] == 1200
         assert 0.0 <= summary[f"eval/{method}_success"] <= 1.0
@@ -44,20 +36,18 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a"))
-    b = recipe.main(tiny(tmp_path / "b"))
-    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(rows(tmp_path / "b" / "metrics.csv"))
+    a, b = same_seed_runs(recipe, tiny, tmp_path)
     for m in ("td3_her", "gcsl", "td3"):
         assert a[f"eval/{m}_final_distance"] == b[f"eval/{m}_final_distance"]
-    c = recipe.main(tiny(tmp_path / "c", "--seed", "1", "--methods", "gcsl"))
+    c = recipe.main(tiny(tmp_path / "c", seed=1, methods="gcsl"))
     assert c["eval/gcsl_final_distance"] != a["eval/gcsl_final_distance"]
 
 
 def test_resume_skips_the_completed_methods(tmp_path):
     out = tmp_path / "run"
-    first = recipe.main(tiny(out, "--methods", "gcsl"))
+    first = recipe.main(tiny(out, methods="gcsl"))
     before = rows(out / "metrics.csv")
-    summary = recipe.main(tiny(out, "--methods", "gcsl", "td3", "--resume"))
+    summary = recipe.main(tiny(out, methods=("gcsl", "td3"), resume=True))
     after = rows(out / "metrics.csv")
     assert summary["eval/gcsl_final_distance"] == first["eval/gcsl_final_distance"]
     assert "eval/td3_success" in summary
@@ -70,7 +60,7 @@ def test_resume_skips_the_completed_methods(tmp_path):
 def test_ctrl_c_then_resume_reruns_the_interrupted_method(tmp_path, monkeypatch):
     """SIGINT during the second method: --resume keeps the first method's rows, reruns the second
     from its start and ends with the uninterrupted run's rows, none twice."""
-    recipe.main(tiny(tmp_path / "full", "--methods", "gcsl", "td3"))
+    recipe.main(tiny(tmp_path / "full", methods=("gcsl", "td3")))
     evaluate, calls = recipe.evaluate, []
 
     def interrupted(actor, cfg):
@@ -82,32 +72,34 @@ def test_ctrl_c_then_resume_reruns_the_interrupted_method(tmp_path, monkeypatch)
     monkeypatch.setattr(recipe, "evaluate", interrupted)
     out = tmp_path / "run"
     with pytest.raises(SystemExit):
-        recipe.main(tiny(out, "--methods", "gcsl", "td3"))
+        recipe.main(tiny(out, methods=("gcsl", "td3")))
     assert [float(r["frames"]) for r in rows(out / "metrics.csv")] == [200.0, 400.0, 600.0]
     monkeypatch.setattr(recipe, "evaluate", evaluate)
-    recipe.main(tiny(out, "--methods", "gcsl", "td3", "--resume"))
+    recipe.main(tiny(out, methods=("gcsl", "td3"), resume=True))
     full = without_time(rows(tmp_path / "full" / "metrics.csv"))
     assert without_time(rows(out / "metrics.csv")) == full
 
 
-def test_bad_settings_are_rejected(tmp_path):
-    with pytest.raises(SystemExit, match="--preset must be one of"):
-        recipe.parse_config(["--preset", "huge"])
+@pytest.mark.parametrize(("args", "message"), [(["--preset", "huge"], "--preset must be one of"),
+                                               (["--num-envs", "0"], "--num-envs must be >= 1"),
+                                               (["--device", "tpu9"], "--device")])
+def test_bad_flags_are_rejected(args, message):
+    with pytest.raises(SystemExit, match=message):
+        recipe.parse_config(args)
+
+
+def test_bad_runs_are_rejected(tmp_path):
     with pytest.raises(SystemExit, match="multiple of num_envs"):
-        recipe.main(tiny(tmp_path, "--total-frames", "900"))
+        recipe.main(tiny(tmp_path, total_frames=900))
     with pytest.raises(SystemExit, match="nothing to resume"):
-        recipe.main(tiny(tmp_path / "empty", "--resume"))
-    with pytest.raises(SystemExit, match="--num-envs must be >= 1"):
-        recipe.parse_config(["--num-envs", "0"])
-    with pytest.raises(SystemExit, match="--device"):
-        recipe.parse_config(["--device", "tpu9"])
+        recipe.main(tiny(tmp_path / "empty", resume=True))
 
 
 def test_td3_with_her_learns_on_a_tiny_budget(tmp_path):
     """TD3+HER, 4 000 frames on the 5x5 arena: deterministic success at the episode's last step
     >= 0.5 (measured 1.0 with seed 0 at 4 000 frames, 0.02 at 2 000)."""
-    cfg = tiny(tmp_path, "--methods", "td3_her", "--total-frames", "4000", "--warmup-frames", "1000",
-               "--eval-every", "4000", "--eval-episodes", "50", "--num-cells", "64", "64", "--batch-size", "128")
+    cfg = tiny(tmp_path, methods="td3_her", total_frames=4000, warmup_frames=1000, eval_every=4000,
+               eval_episodes=50, num_cells=(64, 64), batch_size=128)
     assert recipe.main(cfg)["eval/td3_her_success"] >= 0.5
 
 

@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
+from recipes_util import load_recipe, rows, run_smoke, same_seed_runs, tiny_config, without_time
 
 recipe = load_recipe("hac")
-
-
-def tiny(out, **overrides):
-    args = ["--preset", "smoke", "--out", str(out), "--total-frames", "200", "--eval-every", "100",
-            "--eval-episodes", "2", "--checkpoint-every", "100", "--updates-per-episode", "4",
-            "--frames-per-batch", "25"]
-    args += cli_flags(overrides)
-    return recipe.parse_config(args)
+tiny = tiny_config(recipe, total_frames=200, eval_every=100, eval_episodes=2, checkpoint_every=100,
+                   updates_per_episode=4, frames_per_batch=25)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    run_smoke("hac", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "policy.pt",
-                 "success.png"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("hac", out, "policy.pt", "success.png")
     assert summary["frames"] == 800 and summary["episodes"] > 0
     assert 0.0 <= summary["eval/success"] <= 1.0
     assert summary["wall_seconds"] > 0
@@ -35,13 +23,11 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a"))
-    b = recipe.main(tiny(tmp_path / "b"))
-    ra, rb = rows(tmp_path / "a" / "metrics.csv"), rows(tmp_path / "b" / "metrics.csv")
-    assert without_time(ra) == without_time(rb)
+    a, b = same_seed_runs(recipe, tiny, tmp_path)
     assert a["frames"] == b["frames"] == 200 and a["episodes"] == b["episodes"]
     recipe.main(tiny(tmp_path / "c", seed=1))
-    assert without_time(rows(tmp_path / "c" / "metrics.csv")) != without_time(ra)
+    c_rows, a_rows = rows(tmp_path / "c" / "metrics.csv"), rows(tmp_path / "a" / "metrics.csv")
+    assert without_time(c_rows) != without_time(a_rows)
 
 
 def test_three_levels_on_mountaincar_runs(tmp_path):
@@ -77,13 +63,14 @@ def test_resume_without_checkpoint_fails_clearly(tmp_path):
         recipe.main(tiny(tmp_path / "empty", resume=True))
 
 
-def test_bad_cli_values_are_rejected():
-    with pytest.raises(SystemExit, match="--preset must be one of"):
-        recipe.parse_config(["--preset", "huge"])
-    with pytest.raises(SystemExit, match="--levels"):
-        recipe.parse_config(["--levels", "9"])
-    with pytest.raises(SystemExit, match="--num-envs"):
-        recipe.parse_config(["--num-envs", "0"])
-    with pytest.raises(SystemExit, match="--total-frames"):
-        recipe.parse_config(["--total-frames", "-5"])
+@pytest.mark.parametrize(("args", "message"), [(["--preset", "huge"], "--preset must be one of"),
+                                               (["--levels", "9"], "--levels"),
+                                               (["--num-envs", "0"], "--num-envs"),
+                                               (["--total-frames", "-5"], "--total-frames")])
+def test_bad_cli_values_are_rejected(args, message):
+    with pytest.raises(SystemExit, match=message):
+        recipe.parse_config(args)
+
+
+def test_preset_with_equals_sign_applies_the_preset():
     assert recipe.parse_config(["--preset=smoke"]) == recipe.parse_config(["--preset", "smoke"])

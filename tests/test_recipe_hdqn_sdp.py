@@ -2,30 +2,20 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
+from recipes_util import load_recipe, rows, run_smoke, same_seed_runs, tiny_config, without_time
 
 recipe = load_recipe("hdqn_sdp")
-
-
-def tiny(out, **overrides):
-    args = ["--preset", "smoke", "--out", str(out), "--num-seeds", "1", "--total-frames", "800",
-            "--warmup-frames", "200", "--eval-every", "400", "--eval-episodes", "50"]
-    args += cli_flags(overrides)
-    return recipe.parse_config(args)
+tiny = tiny_config(recipe, num_seeds=1, total_frames=800, warmup_frames=200, eval_every=400,
+                   eval_episodes=50)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it."""
     out = tmp_path / "smoke"
-    run_smoke("hdqn_sdp", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "reward_curve.png",
-                 "hdqn/seed0/metrics.csv", "hdqn/seed0/checkpoint.pt", "hdqn/seed0/policy.pt",
-                 "dqn/seed1/metrics.csv"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("hdqn_sdp", out, "reward_curve.png", "hdqn/seed0/metrics.csv",
+                            "hdqn/seed0/checkpoint.pt", "hdqn/seed0/policy.pt",
+                            "dqn/seed1/metrics.csv")
     assert summary["seeds"] == [0, 1]
     assert summary["optimum"] == pytest.approx(0.208)
     for name in ("hdqn", "dqn"):
@@ -39,9 +29,8 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a"))
-    b = recipe.main(tiny(tmp_path / "b"))
-    for sub in ("metrics.csv", "hdqn/seed0/metrics.csv", "dqn/seed0/metrics.csv"):
+    a, b = same_seed_runs(recipe, tiny, tmp_path)
+    for sub in ("hdqn/seed0/metrics.csv", "dqn/seed0/metrics.csv"):
         a_rows, b_rows = rows(tmp_path / "a" / sub), rows(tmp_path / "b" / sub)
         assert without_time(a_rows) == without_time(b_rows), sub
     assert a["train/hdqn_episode_reward_mean"] == b["train/hdqn_episode_reward_mean"]
@@ -62,17 +51,23 @@ def test_resume_skips_finished_runs_and_continues_longer_ones(tmp_path):
     assert frames == sorted(set(frames)) and frames[-1] == 1_200  # continued, no duplicated rows
 
 
-def test_bad_input_is_refused_in_one_line(tmp_path):
+def test_resume_without_checkpoint_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="nothing to resume"):
         recipe.main(tiny(tmp_path / "empty", resume=True))
-    with pytest.raises(SystemExit, match="--preset must be one of"):
-        recipe.parse_config(["--preset", "huge"])
-    with pytest.raises(SystemExit, match="--agents"):
-        recipe.parse_config(["--agents", "ppo"])
-    with pytest.raises(SystemExit, match="--frames-per-batch must be a multiple"):
-        recipe.parse_config(["--frames-per-batch", "20"])
-    with pytest.raises(SystemExit, match="--device"):
-        recipe.parse_config(["--device", "not_a_device"])
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--preset", "huge"], "--preset must be one of"),
+    (["--agents", "ppo"], "--agents"),
+    (["--frames-per-batch", "20"], "--frames-per-batch must be a multiple"),
+    (["--device", "not_a_device"], "--device"),
+])
+def test_bad_flags_are_refused_in_one_line(args, message):
+    with pytest.raises(SystemExit, match=message):
+        recipe.parse_config(args)
+
+
+def test_device_flag_is_a_config_field():
     assert recipe.parse_config(["--device", "cpu"]).device == "cpu"
 
 

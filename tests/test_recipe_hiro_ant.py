@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
-from recipes_util import load_recipe, rows, run_smoke
+from recipes_util import load_recipe, resumed, run_smoke, tiny_config
 
 recipe = load_recipe("hiro_ant")
+tiny = tiny_config(recipe, warmup_frames=200, eval_episodes=1)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run of the main job, as a user runs it."""
-    out = tmp_path / "smoke"
-    run_smoke("hiro_ant", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "learning_curve.png",
-                 "trajectory.png"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("hiro_ant", tmp_path / "smoke", "learning_curve.png", "trajectory.png")
     assert summary["frames"] == 1000 and summary["env"] == "AntMaze"
     for target in ("16_0", "16_16", "0_16"):
         assert 0.0 <= summary[f"eval/success_{target}"] <= 1.0
@@ -27,10 +21,7 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 @pytest.mark.parametrize("env", ["AntPush", "AntFall", "AntGather"])
 def test_smoke_other_tasks(tmp_path, env):
-    cfg = recipe.parse_config(["--preset", "smoke", "--env", env, "--out", str(tmp_path / env),
-                               "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "400",
-                               "--eval-episodes", "1"])
-    summary = recipe.main(cfg)
+    summary = recipe.main(tiny(tmp_path / env, env=env, total_frames=400, eval_every=400))
     assert summary["frames"] == 400
     assert ("eval/success" in summary) == (env != "AntGather")
     assert (tmp_path / env / "trajectory.png").exists()
@@ -53,15 +44,8 @@ def test_goal_space_flag_sets_the_goals_and_the_intrinsic_reward(space, dims):
 
 
 def test_resume_continues_frames_and_metrics(tmp_path):
-    out = tmp_path / "run"
-    args = ["--preset", "smoke", "--out", str(out), "--eval-every", "300", "--checkpoint-every", "300",
-            "--warmup-frames", "200", "--eval-episodes", "1"]
-    recipe.main(recipe.parse_config([*args, "--total-frames", "300"]))
-    first = rows(out / "metrics.csv")
-    summary = recipe.main(recipe.parse_config([*args, "--total-frames", "600", "--resume"]))
-    after = rows(out / "metrics.csv")
-    assert summary["frames"] == 600
-    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
+    _, after = resumed(recipe, tiny, tmp_path / "run", 300, 600, eval_every=300,
+                       checkpoint_every=300)
     assert [float(r["frames"]) for r in after] == [100.0 * i for i in range(1, 7)]  # every batch
     assert [r["frames"] for r in after if r["eval/success"] != ""] == ["300.0", "600.0"]
 
@@ -86,10 +70,7 @@ def test_collector_envs_follow_the_seed_and_the_frames_done(tmp_path):
 
 def test_multiprocess_collection(tmp_path):
     """--workers 2 runs the same loop on TorchRL's multi-process collector."""
-    cfg = recipe.parse_config(["--preset", "smoke", "--workers", "2", "--out", str(tmp_path / "mp"),
-                               "--total-frames", "400", "--warmup-frames", "200", "--eval-every", "400",
-                               "--eval-episodes", "1"])
-    summary = recipe.main(cfg)
+    summary = recipe.main(tiny(tmp_path / "mp", workers=2, total_frames=400, eval_every=400))
     assert summary["frames"] == 400
 
 

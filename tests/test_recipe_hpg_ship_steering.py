@@ -2,43 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 
 import pytest
-from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
+from recipes_util import load_recipe, rows, run_smoke, same_seed_runs, tiny_config, without_time
 
 recipe = load_recipe("hpg_ship_steering")
-
-
-def tiny(out, **overrides):
-    args = [
-        "--preset",
-        "smoke",
-        "--out",
-        str(out),
-        "--total-frames",
-        "60",
-        "--window",
-        "30",
-        "--eval-every",
-        "60",
-        "--checkpoint-every",
-        "30",
-        "--eval-episodes",
-        "20",
-        "--flat-max-steps",
-        "200",
-        "--low-max-steps",
-        "60",
-        "--low-batch",
-        "20",
-        "--max-calls",
-        "4",
-    ]
-    args += cli_flags(overrides)
-    return recipe.parse_config(args)
+tiny = tiny_config(recipe, total_frames=60, window=30, eval_every=60, checkpoint_every=30,
+                   eval_episodes=20, flat_max_steps=200, low_max_steps=60, low_batch=20,
+                   max_calls=4)
 
 
 def train_rows(path):
@@ -48,18 +21,8 @@ def train_rows(path):
 def test_smoke_preset_writes_everything(tmp_path):
     """The CI smoke run, as a user runs it: both learners on both tasks."""
     out = tmp_path / "smoke"
-    run_smoke("hpg_ship_steering", out)
-    for name in (
-        "config.json",
-        "metrics.csv",
-        "summary.json",
-        "checkpoint.pt",
-        "policy.pt",
-        "learning_curve_gate.png",
-        "learning_curve_region.png",
-    ):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("hpg_ship_steering", out, "policy.pt", "learning_curve_gate.png",
+                            "learning_curve_region.png")
     assert summary["frames"] == 4 * 200 and summary["device"] == "cpu"
     for run in ("gate/flat", "gate/hierarchical", "region/flat", "region/hierarchical"):
         assert 0.0 <= summary[f"{run}/eval_success"] <= 1.0
@@ -77,11 +40,7 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 
 def test_same_seed_same_metrics(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a", tasks=("gate",)))
-    b = recipe.main(tiny(tmp_path / "b", tasks=("gate",)))
-    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(
-        rows(tmp_path / "b" / "metrics.csv")
-    )
+    a, b = same_seed_runs(recipe, tiny, tmp_path, tasks=("gate",))
     assert a["gate/hierarchical/eval_success"] == b["gate/hierarchical/eval_success"]
     recipe.main(tiny(tmp_path / "c", tasks=("gate",), seed=1))
     assert without_time(rows(tmp_path / "c" / "metrics.csv")) != without_time(
@@ -128,17 +87,20 @@ def test_ctrl_c_then_resume_continues_the_same_run(tmp_path, monkeypatch):
     )
 
 
-def test_bad_input_is_refused(tmp_path):
-    with pytest.raises(SystemExit, match="--preset must be one of"):
-        recipe.parse_config(["--preset", "huge"])
-    with pytest.raises(SystemExit, match="multiple of --window"):
-        recipe.parse_config(["--preset", "smoke", "--total-frames", "150", "--window", "100"])
-    with pytest.raises(SystemExit, match="--window must be >= 1"):
-        recipe.parse_config(["--window", "0"])
+@pytest.mark.parametrize(("args", "message"), [
+    (["--preset", "huge"], "--preset must be one of"),
+    (["--preset", "smoke", "--total-frames", "150", "--window", "100"], "multiple of --window"),
+    (["--window", "0"], "--window must be >= 1"),
+    (["--device", "tpu9"], "--device"),
+])
+def test_bad_flags_are_refused(args, message):
+    with pytest.raises(SystemExit, match=message):
+        recipe.parse_config(args)
+
+
+def test_resume_without_checkpoint_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="nothing to resume"):
         recipe.main(tiny(tmp_path / "empty", resume=True))
-    with pytest.raises(SystemExit, match="--device"):
-        recipe.parse_config(["--device", "tpu9"])
 
 
 def test_presets_default_vs_paper():

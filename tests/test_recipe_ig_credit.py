@@ -3,27 +3,17 @@ learning check on the delayed choice (IG credit beats the delayed reward)."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from recipes_util import cli_flags, load_recipe, rows, run_smoke, without_time
+from recipes_util import load_recipe, resumed, rows, run_smoke, same_seed_runs, tiny_config
 
 recipe = load_recipe("ig_credit")
-
-
-def tiny(out, **overrides):
-    args = ["--preset", "smoke", "--out", str(out), "--total-frames", "640", "--eval-every", "320",
-            "--checkpoint-every", "320"]
-    return recipe.parse_config(args + cli_flags(overrides))
+tiny = tiny_config(recipe, total_frames=640, eval_every=320, checkpoint_every=320)
 
 
 def test_smoke_preset_writes_everything(tmp_path):
     out = tmp_path / "smoke"
-    run_smoke("ig_credit", out)
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.pt", "policy.pt",
-                 "learning_curve.png", "credit_example.png"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_smoke("ig_credit", out, "policy.pt", "learning_curve.png",
+                            "credit_example.png")
     assert summary["frames"] == 1600 and summary["method"] == "ig_credit"
     assert summary["episodes"] == 80 and summary["credit_episodes"] == 80
     assert "episodes_to_solve" in summary and 0 <= summary["eval/success"] <= 1
@@ -34,10 +24,7 @@ def test_smoke_preset_writes_everything(tmp_path):
 
 
 def test_same_seed_same_metrics_and_ppo_runs(tmp_path):
-    a = recipe.main(tiny(tmp_path / "a"))
-    b = recipe.main(tiny(tmp_path / "b"))
-    assert without_time(rows(tmp_path / "a" / "metrics.csv")) == without_time(
-        rows(tmp_path / "b" / "metrics.csv"))
+    a, b = same_seed_runs(recipe, tiny, tmp_path)
     assert a["eval/success"] == b["eval/success"]
     ppo = recipe.main(tiny(tmp_path / "ppo", method="ppo"))
     assert ppo["method"] == "ppo" and "credit_episodes" not in ppo
@@ -46,21 +33,18 @@ def test_same_seed_same_metrics_and_ppo_runs(tmp_path):
 
 
 def test_resume_continues_frames_and_metrics(tmp_path):
-    out = tmp_path / "run"
-    recipe.main(tiny(out, total_frames=320))
-    first = rows(out / "metrics.csv")
-    summary = recipe.main(tiny(out, total_frames=640, resume=True))
-    after = rows(out / "metrics.csv")
-    assert summary["frames"] == 640 and summary["episodes"] == 32
-    assert [{k: v for k, v in r.items() if k in f} for r, f in zip(after, first, strict=False)] == first
+    summary, after = resumed(recipe, tiny, tmp_path / "run", 320, 640)
+    assert summary["episodes"] == 32
     assert [float(r["frames"]) for r in after] == [160.0, 320.0, 480.0, 640.0]
 
 
-def test_bad_flags_are_refused():
-    with pytest.raises(SystemExit, match="multiple of --num-envs"):
-        recipe.parse_config(["--num-envs", "16", "--frames-per-batch", "100"])
-    with pytest.raises(SystemExit, match="--preset must be one of"):
-        recipe.parse_config(["--preset", "huge"])
+@pytest.mark.parametrize(("args", "message"), [
+    (["--num-envs", "16", "--frames-per-batch", "100"], "multiple of --num-envs"),
+    (["--preset", "huge"], "--preset must be one of"),
+])
+def test_bad_flags_are_refused(args, message):
+    with pytest.raises(SystemExit, match=message):
+        recipe.parse_config(args)
 
 
 def final_agreement(tmp_path, method: str, seed: int, episodes: int) -> float:
