@@ -54,6 +54,12 @@ ANT_NV = 14
 ANT_OBS_DIM = ANT_NQ + ANT_NV + 1
 #: Scale of the time feature appended to the observation.
 TIME_SCALE = 0.001
+#: Contact softness of every geom, HIRO's (and rllab's) ant.xml defaults (MuJoCo's own default
+#: solimp is 0.9 0.95 0.001). HIRO's maze code also raises solimp to ".995 .995 .01" when the maze
+#: has movable blocks; that is not done here (with it the AntFall block no longer drops into the
+#: chasm in this model: not yet understood).
+GEOM_SOLREF = ".02 1"
+GEOM_SOLIMP = ".8 .8 .01"
 #: HIRO's relative-goal spaces on the Ant: observation dims and the box bound per dim (the box is
 #: [-bound, bound]). "full" is the paper's, qpos[:15]: x, y, z, the torso quaternion, then
 #: (hip, ankle) for each of the four legs. "xy" is the authors' code's x-y configuration: the
@@ -132,7 +138,7 @@ def ant_actuators_xml() -> str:
 
 
 def ant_mjcf(*, worldbody: str = "", torso_z: float = TORSO_Z, floor_size: float = 40.0,
-             model_name: str = "hiro_ant") -> str:
+             model_name: str = "hiro_ant", solimp: str = GEOM_SOLIMP) -> str:
     """The whole MJCF: options, defaults, floor plane, the Ant, ``worldbody`` extras, motors.
 
     Args:
@@ -141,6 +147,7 @@ def ant_mjcf(*, worldbody: str = "", torso_z: float = TORSO_Z, floor_size: float
             ``qvel[:14]`` stay the Ant's.
         torso_z: absolute start height of the torso.
         floor_size: half-extent of the (visual) floor plane; the plane collides everywhere.
+        solimp: the geoms' default contact impedance (HIRO's ``".8 .8 .01"``).
     """
     return f"""<mujoco model="{model_name}">
   <compiler angle="degree" inertiafromgeom="true" autolimits="true"/>
@@ -151,7 +158,8 @@ def ant_mjcf(*, worldbody: str = "", torso_z: float = TORSO_Z, floor_size: float
   </visual>
   <default>
     <joint damping="1" armature="1" limited="true"/>
-    <geom condim="3" friction="1 0.5 0.5" density="5" margin="0.01" rgba="0.8 0.6 0.4 1"/>
+    <geom condim="3" friction="1 0.5 0.5" density="5" margin="0.01" solref="{GEOM_SOLREF}"
+          solimp="{solimp}" rgba="0.8 0.6 0.4 1"/>
   </default>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.2 0.3 0.4" rgb2="0.3 0.4 0.5"

@@ -93,6 +93,13 @@ def test_model_facts_and_spaces(cls):
     assert o[29] == pytest.approx(0.002)
 
 
+@pytest.mark.parametrize("cls", ALL_CLASSES)
+def test_contact_softness_is_hiros(cls):
+    """HIRO's ant.xml sets solref ".02 1" and solimp ".8 .8 .01" on every geom."""
+    m = cls().model
+    np.testing.assert_allclose(m.geom_solimp[:, :3], np.tile([0.8, 0.8, 0.01], (m.ngeom, 1)))
+    np.testing.assert_allclose(m.geom_solref, np.tile([0.02, 1.0], (m.ngeom, 1)))
+
 def test_ant_does_not_collide_with_itself_and_walls_do_not_collide_with_each_other():
     env = AntPushEnv()
     m = env.model
