@@ -18,7 +18,6 @@ demos.pt and learning_curve.png into --out (default runs/gasil_mujoco/<timestamp
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass
 from typing import Literal
@@ -27,23 +26,17 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import (
-    Compose,
-    DoubleToFloat,
-    GymEnv,
-    ObservationNorm,
-    RewardSum,
-    SerialEnv,
     TransformedEnv,
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_hrl.envs.delayed_mujoco import make_delayed_mujoco_env, observation_norm_state
 from torchrl_hrl.experiment import parse_preset_config, save_checkpoint
 from torchrl_hrl.gasil import DiscriminatorSettings, ImitationPPO, make_gail, make_gasil
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.ppo import PPO, make_ppo, ppo_update
 from torchrl_hrl.saved_policy import ppo_export
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
-from torchrl_hrl.transforms.delayed_reward import DelayedReward
 
 ENVS = {"halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
 
@@ -163,27 +156,11 @@ def make_env(cfg: Config, norm_state: dict | None = None, num_envs: int = 1) -> 
     ``num_envs > 1`` steps that many copies in one process (SerialEnv): the policy runs once per
     step for all of them, which is what makes collection fast on a small CPU.
     """
-    make = functools.partial(GymEnv, ENVS[cfg.env], max_episode_steps=cfg.max_episode_steps)
-    env = TransformedEnv(
-        make() if num_envs == 1 else SerialEnv(num_envs, make),
-        Compose(DoubleToFloat(), DelayedReward(cfg.delay, original_key="undelayed_reward"),
-                RewardSum(),  # at the episode end the delayed sum is the whole return
-                ObservationNorm(in_keys=["observation"], standard_normal=True)),
-    )
-    norm = env.transform[-1]
-    if norm_state is None:  # statistics of a uniformly random policy, from seeded envs
-        env.set_seed(cfg.seed + 20_000)
-        obs = env.base_env.rollout(cfg.obs_norm_steps, break_when_any_done=False)["observation"]
-        obs = obs.float()
-        obs = obs.reshape(-1, obs.shape[-1])
-        norm_state = {"loc": obs.mean(0), "scale": obs.std(0).clamp(min=1e-3)}
-    norm.loc, norm.scale = (norm_state["loc"].clone(), norm_state["scale"].clone())
-    return env
+    return make_delayed_mujoco_env(ENVS[cfg.env], delay=cfg.delay,
+                                   max_episode_steps=cfg.max_episode_steps, num_envs=num_envs,
+                                   norm_state=norm_state, norm_seed=cfg.seed + 20_000,
+                                   norm_steps=cfg.obs_norm_steps)
 
-
-def norm_state(env: TransformedEnv) -> dict:
-    norm = env.transform[-1]
-    return {"loc": norm.loc.detach().clone(), "scale": norm.scale.detach().clone()}
 
 
 @dataclass
@@ -194,7 +171,7 @@ class Checkpointed:
     env: TransformedEnv
 
     def state_dict(self) -> dict:
-        return {"agent": self.agent.state_dict(), "norm": norm_state(self.env)}
+        return {"agent": self.agent.state_dict(), "norm": observation_norm_state(self.env)}
 
     def load_state_dict(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
@@ -264,7 +241,7 @@ def main(cfg: Config) -> dict:
     run = Run.start("gasil_mujoco", cfg)
     saved = run.resume_state["agent"]["norm"] if run.resume_state is not None else None
     env = make_env(cfg, demos["norm"] if demos else saved, num_envs=cfg.num_envs)
-    eval_env = make_env(cfg, norm_state(env))  # one env, the training env's normaliser
+    eval_env = make_env(cfg, observation_norm_state(env))  # one env, the training env's normaliser
     agent = make_agent(cfg, env, demos, run.device)
     ppo, imitation = (agent, None) if isinstance(agent, PPO) else (agent.ppo, agent.imitation)
     state = LoopState.from_dict(run.restore(Checkpointed(agent, env)))
@@ -317,7 +294,7 @@ def main(cfg: Config) -> dict:
             "observation": torch.cat([ep["observation"] for ep in eps]),
             "action": torch.cat([ep["action"] for ep in eps]),
             "returns": torch.stack([ep["next", "undelayed_reward"].sum() for ep in eps]),
-            "norm": norm_state(env), "env": cfg.env, "method": cfg.method, "seed": cfg.seed})
+            "norm": observation_norm_state(env), "env": cfg.env, "method": cfg.method, "seed": cfg.seed})
     plot_curves(run.dir / "learning_curve.png",
                 {cfg.method.upper(): run.log.series("eval/return")},
                 ylabel="evaluation return (undelayed)",

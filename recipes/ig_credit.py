@@ -24,7 +24,6 @@ delayed reward) into --out (default runs/ig_credit/<timestamp>).
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass
 from typing import Literal
@@ -33,21 +32,18 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import (
     Compose,
-    DoubleToFloat,
-    GymEnv,
-    ObservationNorm,
     RewardSum,
-    SerialEnv,
     TransformedEnv,
 )
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_hrl.envs import DelayedChoiceEnv
+from torchrl_hrl.envs.delayed_mujoco import make_delayed_mujoco_env, observation_norm_state
 from torchrl_hrl.experiment import parse_preset_config
 from torchrl_hrl.plotting import plot_curves
 from torchrl_hrl.ppo import PPO, make_ppo, ppo_update
 from torchrl_hrl.training import LoopState, Run, RunConfig, train
-from torchrl_hrl.transforms import DelayedReward, IGCreditDecomposition
+from torchrl_hrl.transforms import IGCreditDecomposition
 
 MUJOCO = {"halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
 
@@ -156,25 +152,14 @@ def make_env(cfg: Config, num_envs: int, norm: dict | None = None) -> Transforme
     if cfg.env == "choice":
         return TransformedEnv(DelayedChoiceEnv(batch_size=[num_envs],
                                                episode_length=cfg.episode_length), RewardSum())
-    make = functools.partial(GymEnv, MUJOCO[cfg.env], max_episode_steps=cfg.max_episode_steps)
-    env = TransformedEnv(
-        make() if num_envs == 1 else SerialEnv(num_envs, make),
-        Compose(DoubleToFloat(), DelayedReward(cfg.delay, original_key="undelayed_reward"),
-                RewardSum(), ObservationNorm(in_keys=["observation"], standard_normal=True)))
-    if norm is None:  # statistics of a uniformly random policy, from seeded envs
-        env.set_seed(cfg.seed + 20_000)
-        obs = env.base_env.rollout(cfg.obs_norm_steps, break_when_any_done=False)["observation"]
-        obs = obs.float().reshape(-1, obs.shape[-1])
-        norm = {"loc": obs.mean(0), "scale": obs.std(0).clamp(min=1e-3)}
-    env.transform[-1].loc, env.transform[-1].scale = norm["loc"].clone(), norm["scale"].clone()
-    return env
+    return make_delayed_mujoco_env(MUJOCO[cfg.env], delay=cfg.delay,
+                                   max_episode_steps=cfg.max_episode_steps, num_envs=num_envs,
+                                   norm_state=norm, norm_seed=cfg.seed + 20_000,
+                                   norm_steps=cfg.obs_norm_steps)
 
 
 def norm_of(env: TransformedEnv) -> dict | None:
-    if not isinstance(env.transform, Compose):
-        return None
-    norm = env.transform[-1]
-    return {"loc": norm.loc.detach().clone(), "scale": norm.scale.detach().clone()}
+    return observation_norm_state(env) if isinstance(env.transform, Compose) else None
 
 
 @dataclass
