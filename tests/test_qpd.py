@@ -72,8 +72,8 @@ def qpd_loss(groups: dict, seed: int = 0, **kwargs) -> QPDLoss:
 
 
 def decomposition_gap(loss: QPDLoss, batch: TensorDict) -> tuple[float, TensorDict]:
-    """max |sum_i Q_i(t) - (Q_tot(x_t) - Q_tot(x_T))| over valid steps, relative to the largest
-    |Q_tot(x_t) - Q_tot(x_T)|."""
+    """max |sum_i Q_i(t) - (Q_tot(x_t) - Q_tot(x_E))| over valid steps, relative to the largest
+    |Q_tot(x_t) - Q_tot(x_E)| (x_E: the path's end)."""
     out = loss.decompose(batch)
     mask = batch["collector", "mask"]
     total = sum(out[g, "attributed_value"].sum(-1) for g in loss.groups)
@@ -86,12 +86,12 @@ group_sizes = st.tuples(st.integers(1, 3), st.integers(1, 4), st.integers(2, 4))
 
 @settings(max_examples=60)
 @given(sizes=st.lists(group_sizes, min_size=1, max_size=3), n=st.integers(1, 3),
-       t=st.integers(2, 8), seed=st.integers(0, 2**16))
-def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed):
+       t=st.integers(2, 8), seed=st.integers(0, 2**16), end=st.sampled_from(["anchored", "last_step"]))
+def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed, end):
     """Theorem 1 at the default quadrature (8 Gauss-Legendre points a segment): the agents'
-    Q_i(t) sum to Q_tot(x_t) - Q_tot(x_T) within 1e-3 relative; padded steps get nothing."""
+    Q_i(t) sum to Q_tot(x_t) - Q_tot(x_E) within 1e-3 relative; padded steps get nothing."""
     groups = {f"group{i}": s for i, s in enumerate(sizes)}
-    loss = qpd_loss(groups, seed)
+    loss = qpd_loss(groups, seed, end=end)
     batch = episodes(groups, n, t, seed)
     error, out = decomposition_gap(loss, batch)
     assert error < 1e-3
@@ -100,9 +100,31 @@ def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed):
         assert out[g, "attributed_value"].shape == (n, t, groups[g][0])
         assert (out[g, "attributed_value"][~mask] == 0).all()
     last = mask.sum(-1) - 1
-    for g in groups:
-        assert (out[g, "attributed_value"][torch.arange(n), last] == 0).all(), (
-            "an agent's credit at the episode's last step must be zero")
+    last_credit = torch.cat([out[g, "attributed_value"][torch.arange(n), last] for g in groups], -1)
+    if end == "last_step":
+        assert (last_credit == 0).all(), "the path's last point must get no credit"
+    else:
+        assert last_credit.abs().amax() > 0, "the last step must get credit before the end point"
+
+
+def test_the_anchored_end_is_the_final_observation_with_no_action():
+    """q_tot_end is Q_tot at each episode's last next-observations with all-zero actions, and
+    loss_critic_end is its mean square (what drives it to zero)."""
+    loss = qpd_loss(SPEAKER_LISTENER)
+    batch = episodes(SPEAKER_LISTENER, 3, 5, seed=5, lengths=[5, 2, 3])
+    final = batch["next"][torch.arange(3), torch.tensor([4, 1, 2])].clone()
+    for g, (n, _, a) in SPEAKER_LISTENER.items():
+        final[g, "action"] = torch.zeros(3, n, a)
+    critic = make_qpd_critic({g: (n, o + a) for g, (n, o, a) in SPEAKER_LISTENER.items()},
+                             num_cells=32)
+    loss.critic_network_params.to_module(critic)
+    with torch.no_grad():
+        expected = critic(final)["state_action_value"]
+    torch.testing.assert_close(loss.decompose(batch)["q_tot_end"][:, 0], expected.squeeze(-1))
+    torch.testing.assert_close(loss(batch)["loss_critic_end"].detach(), expected.pow(2).mean())
+    assert "loss_critic_end" not in qpd_loss(SPEAKER_LISTENER, end="last_step")(batch).keys()
+    with pytest.raises(ValueError, match="end must be"):
+        qpd_loss(SPEAKER_LISTENER, end="first_step")
 
 
 def test_riemann_left_converges_slower_than_gauss_legendre():
@@ -147,7 +169,8 @@ def test_each_loss_reaches_only_its_network():
     agents, critic = (list(p.values(True, True)) for p in
                       (loss.agent_network_params, loss.critic_network_params))
     for term, reached, untouched in (("loss_agents", agents, critic),
-                                     ("loss_critic", critic, agents)):
+                                     ("loss_critic", critic, agents),
+                                     ("loss_critic_end", critic, agents)):
         loss.zero_grad(set_to_none=True)
         loss(batch)[term].backward()
         assert all(p.grad is not None for p in reached), f"{term} misses its network"
@@ -203,7 +226,7 @@ def test_the_decomposition_recovers_an_additive_team_value():
     batch = episodes(SPEAKER_LISTENER, 48, 6, seed=4, lengths=[6] * 48)
     parts = additive_values(batch)
     batch["next", "reward"] = (parts["speaker"] + parts["listener"]).unsqueeze(-1)
-    loss = qpd_loss(SPEAKER_LISTENER, 4, gamma=0.0)
+    loss = qpd_loss(SPEAKER_LISTENER, 4, gamma=0.0, end="last_step")
 
     def errors():
         out = loss.decompose(batch)
@@ -218,6 +241,29 @@ def test_the_decomposition_recovers_an_additive_team_value():
         optim.step()
     # relative RMS error of each group's credit (about 0.06 and 0.08 after 300 steps)
     assert max(errors().values()) < 0.1, errors()
+
+
+def test_anchored_credit_sums_to_q_tot_once_the_end_is_learned():
+    """Trained with loss_critic + loss_critic_end, Q_tot at the end points goes to about zero
+    and the agents' credit sums to Q_tot(x_t) itself (Theorem 1's reading)."""
+    batch = episodes(SPEAKER_LISTENER, 48, 6, seed=4, lengths=[6] * 48)
+    parts = additive_values(batch)
+    batch["next", "reward"] = (parts["speaker"] + parts["listener"]).unsqueeze(-1)
+    loss = qpd_loss(SPEAKER_LISTENER, 4, gamma=0.0)
+    optim = torch.optim.Adam(loss.critic_network_params.values(True, True), lr=1e-2)
+
+    def gap():
+        out = loss.decompose(batch)
+        total = sum(out[g, "attributed_value"].sum(-1) for g in loss.groups)
+        return float((total - out["q_tot"]).abs().max() / out["q_tot"].abs().max())
+
+    assert gap() > 0.05, "an untrained critic's end value must not already be zero"
+    for _ in range(300):
+        optim.zero_grad()
+        out = loss(batch)
+        (out["loss_critic"] + out["loss_critic_end"]).backward()
+        optim.step()
+    assert gap() < 0.05, gap()
 
 
 def train_steps(seed: int, steps: int = 3) -> tuple[list, TensorDict]:

@@ -205,7 +205,8 @@ def test_shapes_and_one_update(name):
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         greedy = qpd.greedy_policy(episodes.clone())
     out = qpd.update(episodes)
-    assert sorted(out) == ["decomposition_error", "loss_agents", "loss_critic", "q_tot"]
+    assert sorted(out) == ["decomposition_error", "loss_agents", "loss_critic", "loss_critic_end",
+                        "q_tot"]
     assert all(torch.isfinite(torch.tensor(v)) for v in out.values())
     assert out["decomposition_error"] < 1e-3
     after = {"agents": qpd.loss.agent_network_params, "critic": qpd.loss.critic_network_params,

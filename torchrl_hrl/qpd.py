@@ -165,7 +165,8 @@ class QPD(PartsState):
         explore (TensorDictSequential): an ``EGreedyModule`` per group; :meth:`extend` anneals
             them all by the frames it gets (one ε for every agent). Each agent of each frame
             draws its own exploration coin.
-        loss (QPDLoss): ``loss_critic`` (TD(0) of ``Q_tot`` with a target critic) and
+        loss (QPDLoss): ``loss_critic`` (TD(0) of ``Q_tot`` with a target critic),
+            ``loss_critic_end`` (``Q_tot`` at each episode's anchored path end to zero) and
             ``loss_agents`` (each agent's chosen ``Q_i`` against its path-IG credit).
         critic_optimizer (torch.optim.Optimizer): Adam over the critic.
         agent_optimizer (torch.optim.Optimizer): Adam over the agents' networks. The two losses
@@ -294,21 +295,21 @@ class QPD(PartsState):
 
         ``batch`` is a ``[N, T]`` batch of padded episodes with their windows (:meth:`add_windows`).
 
-        Returns ``loss_critic``, ``loss_agents``, ``decomposition_error`` (how far the agents'
-        targets are from summing to ``Q_tot(x_t) - Q_tot(x_T)``, relative) and ``q_tot`` (the
-        critic's mean ``Q_tot`` over the batch), all before the step; ``{}`` while the buffer
-        holds fewer episodes than a batch.
+        Returns the loss's terms (``loss_critic``, ``loss_agents`` and, with the anchored path
+        end, ``loss_critic_end``), ``decomposition_error`` (how far the agents' targets are from
+        summing to ``Q_tot(x_t) - Q_tot(x_E)``, relative) and ``q_tot`` (the critic's mean
+        ``Q_tot`` over the batch), all before the step; ``{}`` while the buffer holds fewer
+        episodes than a batch.
         """
         if batch is None:
             if len(self.buffer) < self.buffer.batch_size:
                 return {}
             batch = self.sample()
         out = self.loss(batch)
-        total = out.get("loss_critic") + out.get("loss_agents")
+        total = sum(out.get(k) for k in self.loss.out_keys)
         if not torch.isfinite(total):
-            raise FloatingPointError(f"non-finite QPD loss at update {self.num_updates}: "
-                                     f"critic {float(out.get('loss_critic'))}, agents "
-                                     f"{float(out.get('loss_agents'))}")
+            terms = ", ".join(f"{k} {float(out.get(k))}" for k in self.loss.out_keys)
+            raise FloatingPointError(f"non-finite QPD loss at update {self.num_updates}: {terms}")
         self.critic_optimizer.zero_grad(set_to_none=True)
         self.agent_optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -319,7 +320,7 @@ class QPD(PartsState):
         self.target.step()
         self.num_updates += 1
         return {k: float(out.get(k).detach()) for k in
-                ("loss_critic", "loss_agents", "decomposition_error", "q_tot")}
+                (*self.loss.out_keys, "decomposition_error", "q_tot")}
 
     # ------------------------------------------------------------ checkpoint
     def state_dict(self) -> dict:
@@ -358,6 +359,7 @@ def make_qpd(
     hidden_size: int = 64,
     critic_cells: int = 64,
     gamma: float = 0.99,
+    end: str = "anchored",
     steps_per_segment: int = 8,
     method: str = "gausslegendre",
     agent_lr: float = 5e-4,
@@ -388,6 +390,9 @@ def make_qpd(
         hidden_size (int): the agents' LSTM width. Defaults to ``64``.
         critic_cells (int): the critic's layer width. Defaults to ``64``.
         gamma (float): the discount. Defaults to ``0.99``.
+        end (str): where each episode's integration path ends, ``"anchored"`` (the authors'
+            zero-valued end point) or ``"last_step"`` (see
+            :class:`~torchrl_hrl.objectives.qpd.QPDLoss`). Defaults to ``"anchored"``.
         steps_per_segment, method: the path integral's quadrature (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`; the authors use 5 ``"riemann_left"``
             steps). Default to ``8`` and ``"gausslegendre"``.
@@ -428,7 +433,7 @@ def make_qpd(
         >>> qpd.extend(frames)  # two complete episodes
         2
         >>> sorted(qpd.update())
-        ['decomposition_error', 'loss_agents', 'loss_critic', 'q_tot']
+        ['decomposition_error', 'loss_agents', 'loss_critic', 'loss_critic_end', 'q_tot']
     """
     if isinstance(groups, str) or not isinstance(groups, Sequence) or not groups:
         raise ValueError(f"groups must be a non-empty list of agent group names, got {groups!r}")
@@ -467,7 +472,7 @@ def make_qpd(
                       device=device) for g in groups])
     critic = make_qpd_critic({g: (n, obs + actions) for g, (n, obs, actions) in sizes.items()},
                              num_cells=check_positive_int(critic_cells, "critic_cells")).to(device)
-    loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma,
+    loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma, end=end,
                    steps_per_segment=steps_per_segment, method=method)
     storage = LazyTensorStorage(check_positive_int(buffer_size, "buffer_size"), device=device)
     buffer = TensorDictReplayBuffer(storage=storage,

@@ -6,8 +6,12 @@ Reinforcement Learning" (ICML 2020), https://arxiv.org/abs/2002.03950.
 A critic ``Q_tot(x)`` over the joint per-agent features ``x = (o, a)`` is trained by TD. Along an
 episode's own trajectory ``x_t -> x_{t+1} -> ... -> x_T`` (straight segments) the path integrated
 gradients of ``Q_tot`` split ``Q_tot(x_t) - Q_tot(x_T)`` among the features (Theorem 1; exact
-for the integral, up to the quadrature's error in practice);
-agent ``i``'s target ``Q_i(t)`` is the part that falls on its own observation and action, and
+for the integral, up to the quadrature's error in practice). Theorem 1 reads this as a split of
+``Q_tot(x_t)`` itself, i.e. it takes ``Q_tot(x_T) = 0``; as the authors' code does, the path ends
+at a point whose value the critic learns to be zero (the episode's final observation with no
+action), so the agents' targets sum to ``Q_tot(x_t)``, not to a difference whose end term
+depends on how the episode went.
+Agent ``i``'s target ``Q_i(t)`` is the part that falls on its own observation and action, and
 each agent's Q network is regressed onto it. Every step ``t`` of every episode comes from ONE
 path integral per episode: the segment attributions of the reversed trajectory, summed from the
 end backwards (a cumulative sum), all episodes, segments and quadrature points in one batched
@@ -32,7 +36,10 @@ from torchrl.objectives.value.functional import td0_return_estimate
 from torchrl_hrl._checks import check_key, check_positive_int
 from torchrl_hrl.attribution import METHODS, path_integrated_gradients
 
-__all__ = ["MultiChannelCritic", "QPDLoss", "make_qpd_critic"]
+__all__ = ["ENDS", "MultiChannelCritic", "QPDLoss", "make_qpd_critic"]
+
+#: Where an episode's integration path ends (see :class:`QPDLoss`).
+ENDS = ("anchored", "last_step")
 
 
 def _in_group(group: NestedKey, leaf: NestedKey) -> NestedKey:
@@ -151,11 +158,20 @@ class QPDLoss(LossModule):
       was not consulted, so this is a choice).
     * ``loss_agents``: the mean squared error of each agent's chosen ``Q_i(o_t, a_t)`` (from
       ``(group, "action_value")``) against its attributed target ``sum over its features of
-      PathIG(Q_tot)`` along the episode from ``t`` to its last step ``T``. Segment ``t`` integrates
-      from ``x_{t+1}`` (the baseline) to ``x_t``, so the targets sum to ``Q_tot(x_t) -
-      Q_tot(x_T)`` (zero at ``T``) up to the quadrature error, reported as
-      ``"decomposition_error"``: the largest gap over the batch relative to the largest
-      ``|Q_tot(x_t) - Q_tot(x_T)|``. The current critic's weights (detached) are decomposed.
+      PathIG(Q_tot)`` along the episode from ``t`` to its end point ``x_E``. Segment ``t``
+      integrates from ``x_{t+1}`` (the baseline) to ``x_t``, so the targets sum to ``Q_tot(x_t) -
+      Q_tot(x_E)`` up to the quadrature error, reported as ``"decomposition_error"``: the largest
+      gap over the batch relative to the largest ``|Q_tot(x_t) - Q_tot(x_E)|``. The current
+      critic's weights (detached) are decomposed.
+    * ``loss_critic_end`` (``end="anchored"``, the default): the end point ``x_E`` is the last
+      step's next observations with an all-zero action (no action taken: off the one-hot
+      actions the TD loss sees, so anchoring it does not fight the TD targets), and this loss
+      regresses ``Q_tot(x_E)`` to zero, so that the targets sum to ``Q_tot(x_t)`` as Theorem 1
+      states (the authors' code appends the final observation with a no-op action and trains
+      the critic's value there to zero). ``end="last_step"`` ends the path at the last step
+      ``x_T`` itself (no anchor, no ``loss_critic_end``): the targets then sum to ``Q_tot(x_t) -
+      Q_tot(x_T)``, zero at ``T``, and a badly ending episode (low ``Q_tot(x_T)``) raises the
+      targets of all its actions: on simple_spread this fed a greedy drift in one direction.
 
     The input is a batch of padded episodes, batch ``[N, T]`` (what TorchRL's
     ``split_trajectories`` returns), with a validity mask; steps past an episode's end repeat
@@ -174,6 +190,9 @@ class QPDLoss(LossModule):
     Keyword Args:
         groups (sequence of NestedKey): the agent groups, e.g. ``["speaker", "listener"]``.
         gamma (float, optional): discount in ``[0, 1]``. Defaults to ``0.99``.
+        end (str, optional): where each episode's path ends: ``"anchored"`` (a zero-action end
+            point whose value is learned to be zero) or ``"last_step"`` (see above). Defaults to
+            ``"anchored"``.
         steps_per_segment (int, optional): quadrature points per segment. Defaults to ``8``.
         method (str, optional): the rule (:data:`torchrl_hrl.attribution.METHODS`). Defaults to
             ``"gausslegendre"``: with 8 points the targets of random tanh critics on random
@@ -209,10 +228,10 @@ class QPDLoss(LossModule):
         ...                    batch_size=[N, T])
         >>> out = loss(batch)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
-        ['loss_agents', 'loss_critic']
+        ['loss_agents', 'loss_critic', 'loss_critic_end']
         >>> bool(out["decomposition_error"] < 1e-3)
         True
-        >>> (out["loss_agents"] + out["loss_critic"]).backward()
+        >>> sum(out[k] for k in loss.out_keys).backward()
     """
 
     @dataclass
@@ -246,7 +265,7 @@ class QPDLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_critic", "loss_agents"]
+    out_keys = ["loss_critic", "loss_critic_end", "loss_agents"]
 
     agent_network: TensorDictModuleBase
     agent_network_params: TensorDictParams
@@ -256,7 +275,8 @@ class QPDLoss(LossModule):
     target_critic_network_params: TensorDictParams
 
     def __init__(self, agent_network: TensorDictModuleBase, critic_network: TensorDictModuleBase,
-                 *, groups: Sequence[NestedKey], gamma: float = 0.99, steps_per_segment: int = 8,
+                 *, groups: Sequence[NestedKey], gamma: float = 0.99, end: str = "anchored",
+                 steps_per_segment: int = 8,
                  method: str = "gausslegendre", loss_function: str = "l2",
                  max_rows_per_chunk: int | None = None):
         for name, net in (("agent_network", agent_network), ("critic_network", critic_network)):
@@ -269,6 +289,8 @@ class QPDLoss(LossModule):
             raise ValueError(f"groups must not repeat a group, got {groups}")
         if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 <= gamma <= 1:
             raise ValueError(f"gamma must be a number in [0, 1], got {gamma!r}")
+        if end not in ENDS:
+            raise ValueError(f"end must be one of {ENDS}, got {end!r}")
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if loss_function not in ("l2", "l1", "smooth_l1"):
@@ -277,6 +299,9 @@ class QPDLoss(LossModule):
         super().__init__()
         self.groups = groups
         self.gamma = float(gamma)
+        self.end = end
+        if end == "last_step":
+            self.out_keys = ["loss_critic", "loss_agents"]
         self.steps_per_segment = check_positive_int(steps_per_segment, "steps_per_segment")
         self.method, self.loss_function = method, loss_function
         if max_rows_per_chunk is not None:
@@ -371,14 +396,28 @@ class QPDLoss(LossModule):
             out = self.agent_network(tensordict.clone(False))
         return {g: out.get(_in_group(g, self.tensor_keys.action_value)) for g in self.groups}
 
-    def _attributed(self, features: TensorDictBase, mask: torch.Tensor):
+    def _end_point(self, tensordict: TensorDictBase, mask: torch.Tensor) -> TensorDictBase | None:
+        """Each episode's anchored end point ``[N]``: its last step's next observations, no action."""
+        if self.end == "last_step":
+            return None
+        last = mask.sum(-1) - 1
+        final = tensordict.get("next")[torch.arange(mask.shape[0], device=mask.device), last]
+        zero = {g: torch.zeros_like(tensordict.get(_in_group(g, self.tensor_keys.action))[:, 0])
+                for g in self.groups}
+        return self._features(final, zero)
+
+    def _attributed(self, features: TensorDictBase, end: TensorDictBase | None,
+                    mask: torch.Tensor):
         """Per group ``Q_i(t)`` ``[N, T, n_g]`` and the path integral, all episodes at once."""
         n, t = mask.shape
         last = mask.sum(-1, keepdim=True) - 1
         steps = torch.arange(t, device=mask.device)
-        # Points in reversed time, [T, N]: x_{T-1}, ..., x_0, padding repeating each episode's end.
+        # Points in reversed time, [T, N]: x_{T-1}, ..., x_0, padding repeating each episode's
+        # last step (empty segments), all after the end point when there is one.
         time_index = torch.minimum(steps.flip(0).unsqueeze(-1), last.T)
         path = features[torch.arange(n, device=mask.device).expand(t, n), time_index]
+        if end is not None:
+            path = torch.cat([end.unsqueeze(0), path], 0)
         params = self.critic_network_params.detach()
         ig = path_integrated_gradients(
             lambda td: self._q_tot(td, params), path, steps_per_segment=self.steps_per_segment,
@@ -388,9 +427,11 @@ class QPDLoss(LossModule):
         for g in self.groups:
             seg = sum(ig.segments.get(_in_group(g, k)).sum(-1)
                       for k in (self.tensor_keys.observation, self.tensor_keys.action))
-            # Segment s runs from reversed point s to s + 1, i.e. x_{t+1} -> x_t for t = T-2-s.
-            summed = torch.cat([torch.zeros_like(seg[:1]), seg.cumsum(0)])
-            credit[g] = summed.flip(0).transpose(0, 1)
+            # Credit at a point: every segment from the path's end up to it (a cumulative sum).
+            summed = seg.cumsum(0)
+            if end is None:  # the last step is the path's end: nothing attributed to it
+                summed = torch.cat([torch.zeros_like(seg[:1]), summed])
+            credit[g] = summed.flip(0).transpose(0, 1) * mask.unsqueeze(-1).to(seg.dtype)
         return credit
 
     def _inputs(self, tensordict: TensorDictBase):
@@ -420,25 +461,41 @@ class QPDLoss(LossModule):
 
         Returns:
             TensorDict of batch ``[N, T]``: ``(group, "attributed_value")`` ``[N, T, n_g]``,
-            ``"q_tot"`` (``Q_tot(x_t)``) and ``"q_tot_end"`` (the episode's ``Q_tot(x_T)``);
-            over valid steps all agents' attributed values sum to ``q_tot - q_tot_end``.
+            ``"q_tot"`` (``Q_tot(x_t)``) and ``"q_tot_end"`` (``Q_tot`` at the episode's path end:
+            the anchored end point, or the last step for ``end="last_step"``); over valid steps
+            all agents' attributed values sum to ``q_tot - q_tot_end``.
         """
         with torch.no_grad():
             mask, _, _, features = self._inputs(tensordict)
-            credit = self._attributed(features, mask)
+            end = self._end_point(tensordict, mask)
+            credit = self._attributed(features, end, mask)
             q = self._q_tot(features, self.critic_network_params).squeeze(-1)
-        end = q.gather(1, mask.sum(-1, keepdim=True) - 1).expand_as(q)
-        out = TensorDict(q_tot=q, q_tot_end=end, batch_size=tensordict.batch_size)
+            q_end = self._path_end_value(q, end, mask, self.critic_network_params)
+        out = TensorDict(q_tot=q, q_tot_end=q_end.expand_as(q), batch_size=tensordict.batch_size)
         for g in self.groups:
             out.set(_in_group(g, "attributed_value"), credit[g])
         return out
 
+    def _path_end_value(self, q: torch.Tensor, end: TensorDictBase | None, mask: torch.Tensor,
+                        params: TensorDictBase) -> torch.Tensor:
+        """``Q_tot`` at each episode's path end ``[N, 1]`` (``q``: ``Q_tot(x_t)`` ``[N, T]``)."""
+        if end is None:
+            return q.gather(1, mask.sum(-1, keepdim=True) - 1)
+        return self._q_tot(end, params)
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """``loss_critic`` and ``loss_agents`` on a ``[N, T]`` batch of padded episodes."""
+        """``loss_critic``, ``loss_critic_end`` (anchored end) and ``loss_agents`` on a ``[N, T]``
+        batch of padded episodes."""
         mask, values, actions, features = self._inputs(tensordict)
         q = self._q_tot(features, self.critic_network_params)  # [N, T, 1]
         valid = mask.to(q.dtype)
+        end = self._end_point(tensordict, mask)
+        out = {}
+        if end is not None:
+            q_end = self._q_tot(end, self.critic_network_params)  # [N, 1]
+            out["loss_critic_end"] = distance_loss(q_end, torch.zeros_like(q_end),
+                                                   self.loss_function).mean()
         with torch.no_grad():
             nxt = tensordict.get("next")
             greedy = {g: nn.functional.one_hot(v.argmax(-1), v.shape[-1])
@@ -447,8 +504,9 @@ class QPDLoss(LossModule):
             reward = self._team(nxt, self.tensor_keys.reward, q).to(q.dtype)
             target = td0_return_estimate(self.gamma, q_next, reward,
                                          self._team(nxt, self.tensor_keys.terminated, q))
-            credit = self._attributed(features, mask)
-            gap = q.squeeze(-1) - q.squeeze(-1).gather(1, mask.sum(-1, keepdim=True) - 1)
+            credit = self._attributed(features, end, mask)
+            gap = q.squeeze(-1) - self._path_end_value(q.squeeze(-1), end, mask,
+                                                       self.critic_network_params)
             total = sum(c.sum(-1) for c in credit.values())
             error = ((total - gap).abs() * valid).max() / ((gap.abs() * valid).max() + 1e-6)
         loss_critic = (distance_loss(q, target, self.loss_function).squeeze(-1) * valid).sum()
@@ -458,6 +516,6 @@ class QPDLoss(LossModule):
                                     self.loss_function).mean(-1)
         return TensorDict(
             loss_critic=loss_critic / valid.sum(),
-            loss_agents=(loss_agents * valid).sum() / valid.sum(),
+            loss_agents=(loss_agents * valid).sum() / valid.sum(), **out,
             decomposition_error=error, q_tot=(q.detach().squeeze(-1) * valid).sum() / valid.sum(),
         )
