@@ -262,6 +262,20 @@ def test_epsilon_floor_is_a_distribution_with_a_floor(epsilon, seed):
     assert (probs >= epsilon / 4 - 1e-6).all()
 
 
+def test_epsilon_floor_is_saved_with_the_state_dict():
+    """The annealed floor travels with the module's state (a saved policy keeps it)."""
+    floor = EpsilonFloorSoftmax(0.5)
+    floor.epsilon = 0.05
+    fresh = EpsilonFloorSoftmax(0.5)
+    fresh.load_state_dict(floor.state_dict())
+    assert fresh.epsilon == pytest.approx(0.05)
+    logits = torch.tensor([0.0, 100.0])
+    torch.testing.assert_close(fresh(logits), floor(logits))
+    with pytest.raises(ValueError, match="epsilon"):
+        fresh.epsilon = 1.5
+    assert fresh.epsilon == pytest.approx(0.05), "a refused epsilon changed the floor"
+
+
 def test_set_keys_refuses_unknown_names():
     loss = mlp_loss()
     with pytest.raises(ValueError, match="not_a_key"):

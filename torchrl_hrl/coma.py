@@ -50,7 +50,7 @@ class MaskedEpsilonFloorSoftmax(EpsilonFloorSoftmax):
         mask = mask.bool()
         probs = torch.where(mask, logits, -torch.inf).softmax(-1)
         uniform = mask.to(probs.dtype) / mask.sum(-1, keepdim=True)
-        return (1 - self.epsilon) * probs + self.epsilon * uniform
+        return (1 - self.eps) * probs + self.eps * uniform
 
 
 @dataclass

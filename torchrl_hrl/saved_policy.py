@@ -564,9 +564,9 @@ def cooperative_export(agent, env: EnvBase, *, recipe: str | None = None) -> Pol
     ``agent`` is a :class:`~torchrl_hrl.qpd.QPD`, a :class:`~torchrl_hrl.coma.COMA`, a
     :class:`~torchrl_hrl.value_decomposition.ValueDecomposition` (QMIX or VDN) or, for independent
     Q-learning with one learner per group, a mapping ``{group: IndependentQ}``. Groups, windows,
-    hidden sizes and parameter sharing are read from ``agent``; ε is a buffer of the policy, saved
-    with its state dict. A COMA policy loaded with ``deterministic=False`` samples with its floor
-    at the end of its schedule (``eps_end``), where training leaves it.
+    hidden sizes and parameter sharing are read from ``agent``; ε (and COMA's exploration floor)
+    is a buffer of the policy, saved with its state dict: a COMA policy loaded with
+    ``deterministic=False`` samples with the floor it had when saved.
 
     Args:
         agent: the learner (see above).

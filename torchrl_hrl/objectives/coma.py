@@ -154,20 +154,22 @@ class EpsilonFloorSoftmax(nn.Module):
 
     def __init__(self, epsilon: float):
         super().__init__()
+        # A buffer, so that a saved policy keeps the floor it was trained to.
+        self.register_buffer("eps", torch.zeros(()))
         self.epsilon = epsilon
 
     @property
     def epsilon(self) -> float:
-        return self._epsilon
+        return float(self.eps)
 
     @epsilon.setter
     def epsilon(self, value: float) -> None:
         if not 0.0 <= float(value) <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {value!r}")
-        self._epsilon = float(value)
+        self.eps.fill_(float(value))
 
     def forward(self, logits: torch.Tensor) -> torch.Tensor:
-        return (1 - self.epsilon) * logits.softmax(-1) + self.epsilon / logits.shape[-1]
+        return (1 - self.eps) * logits.softmax(-1) + self.eps / logits.shape[-1]
 
 
 class COMALoss(LossModule):
