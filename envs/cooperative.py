@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import functools
 import importlib
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,12 +41,12 @@ from torchrl.envs import (
     EnvBase,
     FlattenObservation,
     ParallelEnv,
-    PettingZooWrapper,
     SerialEnv,
     Transform,
     TransformedEnv,
 )
 
+from torchrl_hrl.envs.pettingzoo_envs import wrap_parallel_env
 from torchrl_hrl.transforms.team_reward import TeamReward
 
 __all__ = [
@@ -128,12 +127,8 @@ def _wrapped_task(name: str, categorical_actions: bool, kwargs: dict, seed: int 
 
     Module level, with plain arguments, so that ``ParallelEnv`` can pickle it for its workers.
     """
-    parallel_env = COOPERATIVE_TASKS[name].parallel_env(**kwargs)
-    with warnings.catch_warnings():
-        # TorchRL warns on every pettingzoo but 1.24.3; this project pins and tests 1.27.
-        warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-        return PettingZooWrapper(parallel_env, return_state=True,
-                                 categorical_actions=categorical_actions, seed=seed)
+    return wrap_parallel_env(COOPERATIVE_TASKS[name].parallel_env(**kwargs), return_state=True,
+                             categorical_actions=categorical_actions, seed=seed)
 
 
 def _flatten_features(env: EnvBase) -> list[Transform]:

@@ -21,7 +21,7 @@ from torchrl_hrl.envs.matrix_game import (
     matrix_payoff,
 )
 
-__all__ = ["make_pettingzoo_env", "pettingzoo_env_names"]
+__all__ = ["make_pettingzoo_env", "pettingzoo_env_names", "wrap_parallel_env"]
 
 #: The name of ``torchrl_hrl.envs.predator_prey``'s task.
 PREDATOR_PREY = "predator_prey"
@@ -77,6 +77,7 @@ def make_pettingzoo_env(
     categorical_actions: bool = False,
     seed: int | None = None,
     batched: int | Sequence[int] | None = None,
+    return_state: bool = False,
     **kwargs,
 ) -> EnvBase:
     """The multi-agent task ``name`` as a TorchRL env.
@@ -102,6 +103,9 @@ def make_pettingzoo_env(
             twin :class:`~torchrl_hrl.envs.matrix_game.BatchedMatrixGameEnv` with this batch
             size instead of the wrapped PettingZoo env (same keys and specs, one tensor op per
             step for the whole batch).
+        return_state (bool, optional): the wrapped env also returns the task's global
+            ``"state"`` (``PettingZooWrapper(..., return_state=True)``: what QMIX's mixer and
+            centralised critics read). Not for the batched twin. Defaults to ``False``.
         **kwargs: the task's own arguments.
 
     Examples:
@@ -120,6 +124,9 @@ def make_pettingzoo_env(
         if name not in MATRIX_GAMES:
             raise ValueError(f"batched is only available for the matrix games {list(MATRIX_GAMES)},"
                              f" got name={name!r}")
+        if return_state:
+            raise ValueError("return_state is not available with batched (the matrix games "
+                             "are stateless)")
         batch_size = _batch_size(batched)
         payoff = matrix_payoff(name, k=kwargs.pop("k", None))
         env = BatchedMatrixGameEnv(payoff, batch_size, categorical_actions=categorical_actions,
@@ -127,8 +134,17 @@ def make_pettingzoo_env(
         if seed is not None:
             env.set_seed(seed)
         return env
-    parallel_env = _parallel_env(name, dict(kwargs))
+    return wrap_parallel_env(_parallel_env(name, dict(kwargs)), categorical_actions=categorical_actions,
+                             seed=seed, return_state=return_state)
+
+
+def wrap_parallel_env(parallel_env, *, categorical_actions: bool = False, seed: int | None = None,
+                      return_state: bool = False) -> PettingZooWrapper:
+    """``PettingZooWrapper(parallel_env, ...)`` without its version warning.
+
+    TorchRL 0.14 warns on every PettingZoo but 1.24.3; this project pins and tests 1.27.
+    """
     with warnings.catch_warnings():
-        # TorchRL warns on every pettingzoo but 1.24.3; this project pins and tests 1.27.
         warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-        return PettingZooWrapper(parallel_env, categorical_actions=categorical_actions, seed=seed)
+        return PettingZooWrapper(parallel_env, categorical_actions=categorical_actions, seed=seed,
+                                 return_state=return_state)

@@ -63,6 +63,15 @@ def test_an_mpe2_task_builds_and_rolls_out():
     assert tag.rollout(2)["adversary", "action"].shape == (2, 1)
 
 
+def test_return_state_adds_the_global_state():
+    env = make_pettingzoo_env("simple_spread_v4", N=2, max_cycles=5, seed=0, return_state=True)
+    td = env.rollout(2)
+    assert td["state"].shape[0] == 2 and td["next", "state"].shape == td["state"].shape
+    assert "state" not in make_pettingzoo_env("simple_spread_v4", N=2, max_cycles=5).reset().keys()
+    with pytest.raises(ValueError, match="return_state"):
+        make_pettingzoo_env("climbing", batched=2, return_state=True)
+
+
 def test_predator_prey_builds_and_rolls_out():
     env = make_pettingzoo_env("predator_prey", seed=0)
     td = env.rollout(2)
