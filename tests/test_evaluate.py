@@ -19,6 +19,14 @@ evaluate = load_recipe("evaluate")
 hiro_point = load_recipe("hiro_point")
 hiro_ant = load_recipe("hiro_ant")
 
+def smoke_run(tmp_path_factory, name: str, flags: list[str], *, label: str | None = None,
+              folder: str = "run"):
+    """Run recipe ``name`` with ``flags`` into a fresh folder; its module, folder and summary."""
+    recipe = load_recipe(name)
+    out = tmp_path_factory.mktemp(label or name) / folder
+    return recipe, out, recipe.main(recipe.parse_config([*flags, "--out", str(out)]))
+
+
 ANT_FLAGS = ["--total-frames", "200", "--warmup-frames", "100", "--frames-per-batch", "100",
              "--eval-every", "200", "--checkpoint-every", "200", "--eval-episodes", "1",
              "--max-episode-steps", "20"]
@@ -26,16 +34,12 @@ ANT_FLAGS = ["--total-frames", "200", "--warmup-frames", "100", "--frames-per-ba
 
 @pytest.fixture(scope="module")
 def point_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hiro_point") / "run"
-    hiro_point.main(hiro_point.parse_config(["--preset", "smoke", "--out", str(out)]))
-    return out
+    return smoke_run(tmp_path_factory, "hiro_point", ["--preset", "smoke"])[1]
 
 
 @pytest.fixture(scope="module")
 def ant_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hiro_ant") / "run"
-    hiro_ant.main(hiro_ant.parse_config(["--preset", "smoke", "--out", str(out), *ANT_FLAGS]))
-    return out
+    return smoke_run(tmp_path_factory, "hiro_ant", ["--preset", "smoke", *ANT_FLAGS])[1]
 
 
 def last_eval_row(run) -> dict[str, float]:
@@ -157,10 +161,7 @@ GASIL_FLAGS = ["--preset", "smoke", "--eval-every", "3072", "--max-episode-steps
 
 @pytest.fixture(scope="module")
 def gasil_run(tmp_path_factory):
-    recipe = load_recipe("gasil_mujoco")
-    out = tmp_path_factory.mktemp("gasil_mujoco") / "run"
-    recipe.main(recipe.parse_config([*GASIL_FLAGS, "--out", str(out)]))
-    return recipe, out
+    return smoke_run(tmp_path_factory, "gasil_mujoco", GASIL_FLAGS)[:2]
 
 
 def test_gasil_policy_carries_its_normaliser_and_acts_like_the_trained_one(gasil_run):
@@ -198,10 +199,7 @@ def test_gasil_evaluation_equals_the_runs_final_one(gasil_run):
 
 @pytest.fixture(scope="module")
 def hac_run(tmp_path_factory):
-    recipe = load_recipe("hac")
-    out = tmp_path_factory.mktemp("hac") / "run"
-    recipe.main(recipe.parse_config(["--preset", "smoke", "--out", str(out)]))
-    return recipe, out
+    return smoke_run(tmp_path_factory, "hac", ["--preset", "smoke"])[:2]
 
 
 def test_hac_policy_carries_its_levels_and_acts_like_the_trained_one(hac_run):
@@ -239,10 +237,7 @@ HDQN_FLAGS = ["--preset", "smoke", "--num-seeds", "1", "--total-frames", "2000"]
 
 @pytest.fixture(scope="module")
 def hdqn_study(tmp_path_factory):
-    recipe = load_recipe("hdqn_sdp")
-    out = tmp_path_factory.mktemp("hdqn_sdp") / "study"
-    recipe.main(recipe.parse_config([*HDQN_FLAGS, "--out", str(out)]))
-    return recipe, out
+    return smoke_run(tmp_path_factory, "hdqn_sdp", HDQN_FLAGS, folder="study")[:2]
 
 
 @pytest.mark.parametrize("name", ["hdqn", "dqn"])
@@ -280,10 +275,9 @@ def test_hdqn_evaluation_equals_each_runs_final_one(hdqn_study):
 
 @pytest.fixture(scope="module", params=["flat", "hierarchical"])
 def hpg_run(request, tmp_path_factory):
-    recipe = load_recipe("hpg_ship_steering")
-    out = tmp_path_factory.mktemp(f"hpg_{request.param}") / "run"
     flags = ["--preset", "smoke", "--tasks", "gate", "--learners", request.param]
-    recipe.main(recipe.parse_config([*flags, "--out", str(out)]))
+    _, out, _ = smoke_run(tmp_path_factory, "hpg_ship_steering", flags,
+                          label=f"hpg_{request.param}")
     trained = torch.load(out / "checkpoint.pt", weights_only=True)["agent"]["current"]["agent"]
     return request.param, out, trained
 
@@ -367,11 +361,10 @@ def test_ig_credit_policy_reloads_and_evaluates(tmp_path):
     ("speaker_listener", "qmix"), ("speaker_listener", "iql"),
 ], ids="-".join)
 def qpd_run(request, tmp_path_factory):
-    recipe = load_recipe("qpd_pettingzoo")
     task, method = request.param
-    out = tmp_path_factory.mktemp(f"qpd_pettingzoo_{task}_{method}") / "run"
     flags = ["--preset", "smoke", "--env", task, "--method", method]
-    summary = recipe.main(recipe.parse_config([*flags, "--out", str(out)]))
+    recipe, out, summary = smoke_run(tmp_path_factory, "qpd_pettingzoo", flags,
+                                     label=f"qpd_pettingzoo_{task}_{method}")
     return recipe, recipe.parse_config(flags), out, summary
 
 
