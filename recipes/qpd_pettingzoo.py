@@ -87,6 +87,8 @@ class Config(RunConfig):
     """Episodes per QPD update (QPD samples whole episodes)."""
     window: int = 12
     """QPD: observations in each agent's window (the authors: 12)."""
+    qpd_end: Literal["anchored", "origin", "last_step"] = "anchored"
+    """QPD: where each episode's integration path ends (torchrl_hrl.objectives.qpd.QPDLoss)."""
     buffer_size: int = 50_000
     """Replay capacity (transitions)."""
     anneal_frames: int = 50_000
@@ -174,7 +176,8 @@ def make_agent(cfg: Config, env: EnvBase, device):
 
         length = cfg.max_cycles or EPISODE_LENGTH[cfg.env]
         return make_qpd(*specs, groups=groups, window=cfg.window, hidden_size=cfg.num_cells[0],
-                        critic_cells=cfg.num_cells[0], gamma=cfg.gamma, agent_lr=cfg.lr,
+                        critic_cells=cfg.num_cells[0], gamma=cfg.gamma, end=cfg.qpd_end,
+                        agent_lr=cfg.lr,
                         critic_lr=cfg.lr, batch_size=cfg.episodes_per_update,
                         buffer_size=max(cfg.buffer_size // length, cfg.episodes_per_update),
                         max_episode_length=length, anneal_frames=cfg.anneal_frames,

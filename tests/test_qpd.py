@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.objectives import SoftUpdate
 
-from torchrl_hrl.objectives.qpd import QPDLoss, make_qpd_critic
+from torchrl_hrl.objectives.qpd import ENDS, QPDLoss, make_qpd_critic
 
 # Most tests never move the target critic; TorchRL warns about that on every call.
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
@@ -86,7 +86,7 @@ group_sizes = st.tuples(st.integers(1, 3), st.integers(1, 4), st.integers(2, 4))
 
 @settings(max_examples=60)
 @given(sizes=st.lists(group_sizes, min_size=1, max_size=3), n=st.integers(1, 3),
-       t=st.integers(2, 8), seed=st.integers(0, 2**16), end=st.sampled_from(["anchored", "last_step"]))
+       t=st.integers(2, 8), seed=st.integers(0, 2**16), end=st.sampled_from(ENDS))
 def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed, end):
     """Theorem 1 at the default quadrature (8 Gauss-Legendre points a segment): the agents'
     Q_i(t) sum to Q_tot(x_t) - Q_tot(x_E) within 1e-3 relative; padded steps get nothing."""
@@ -122,7 +122,15 @@ def test_the_anchored_end_is_the_final_observation_with_no_action():
         expected = critic(final)["state_action_value"]
     torch.testing.assert_close(loss.decompose(batch)["q_tot_end"][:, 0], expected.squeeze(-1))
     torch.testing.assert_close(loss(batch)["loss_critic_end"].detach(), expected.pow(2).mean())
-    assert "loss_critic_end" not in qpd_loss(SPEAKER_LISTENER, end="last_step")(batch).keys()
+    origin = qpd_loss(SPEAKER_LISTENER, end="origin")
+    zeros = final.apply(torch.zeros_like)
+    origin.critic_network_params.to_module(critic)
+    with torch.no_grad():
+        at_zero = critic(zeros)["state_action_value"].squeeze(-1)
+    torch.testing.assert_close(origin.decompose(batch)["q_tot_end"][:, 0], at_zero)
+    assert at_zero.unique().numel() == 1, "the origin end point is the same for every episode"
+    for other in ("origin", "last_step"):
+        assert "loss_critic_end" not in qpd_loss(SPEAKER_LISTENER, end=other)(batch).keys()
     with pytest.raises(ValueError, match="end must be"):
         qpd_loss(SPEAKER_LISTENER, end="first_step")
 

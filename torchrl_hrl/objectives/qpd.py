@@ -39,7 +39,7 @@ from torchrl_hrl.attribution import METHODS, path_integrated_gradients
 __all__ = ["ENDS", "MultiChannelCritic", "QPDLoss", "make_qpd_critic"]
 
 #: Where an episode's integration path ends (see :class:`QPDLoss`).
-ENDS = ("anchored", "last_step")
+ENDS = ("anchored", "origin", "last_step")
 
 
 def _in_group(group: NestedKey, leaf: NestedKey) -> NestedKey:
@@ -172,6 +172,10 @@ class QPDLoss(LossModule):
       ``x_T`` itself (no anchor, no ``loss_critic_end``): the targets then sum to ``Q_tot(x_t) -
       Q_tot(x_T)``, zero at ``T``, and a badly ending episode (low ``Q_tot(x_T)``) raises the
       targets of all its actions: on simple_spread this fed a greedy drift in one direction.
+      ``end="origin"`` ends every path at the same point, all features zero (the usual
+      integrated-gradients baseline), and trains nothing there: the targets sum to
+      ``Q_tot(x_t) - Q_tot(0)``, i.e. to ``Q_tot(x_t)`` up to one constant shared by every
+      episode, which no agent's argmax sees.
 
     The input is a batch of padded episodes, batch ``[N, T]`` (what TorchRL's
     ``split_trajectories`` returns), with a validity mask; steps past an episode's end repeat
@@ -191,8 +195,8 @@ class QPDLoss(LossModule):
         groups (sequence of NestedKey): the agent groups, e.g. ``["speaker", "listener"]``.
         gamma (float, optional): discount in ``[0, 1]``. Defaults to ``0.99``.
         end (str, optional): where each episode's path ends: ``"anchored"`` (a zero-action end
-            point whose value is learned to be zero) or ``"last_step"`` (see above). Defaults to
-            ``"anchored"``.
+            point whose value is learned to be zero), ``"origin"`` (the all-zero point) or
+            ``"last_step"`` (see above). Defaults to ``"anchored"``.
         steps_per_segment (int, optional): quadrature points per segment. Defaults to ``8``.
         method (str, optional): the rule (:data:`torchrl_hrl.attribution.METHODS`). Defaults to
             ``"gausslegendre"``: with 8 points the targets of random tanh critics on random
@@ -300,7 +304,7 @@ class QPDLoss(LossModule):
         self.groups = groups
         self.gamma = float(gamma)
         self.end = end
-        if end == "last_step":
+        if end != "anchored":
             self.out_keys = ["loss_critic", "loss_agents"]
         self.steps_per_segment = check_positive_int(steps_per_segment, "steps_per_segment")
         self.method, self.loss_function = method, loss_function
@@ -404,7 +408,8 @@ class QPDLoss(LossModule):
         final = tensordict.get("next")[torch.arange(mask.shape[0], device=mask.device), last]
         zero = {g: torch.zeros_like(tensordict.get(_in_group(g, self.tensor_keys.action))[:, 0])
                 for g in self.groups}
-        return self._features(final, zero)
+        end = self._features(final, zero)
+        return end.apply(torch.zeros_like) if self.end == "origin" else end
 
     def _attributed(self, features: TensorDictBase, end: TensorDictBase | None,
                     mask: torch.Tensor):
@@ -492,7 +497,7 @@ class QPDLoss(LossModule):
         valid = mask.to(q.dtype)
         end = self._end_point(tensordict, mask)
         out = {}
-        if end is not None:
+        if self.end == "anchored":
             q_end = self._q_tot(end, self.critic_network_params)  # [N, 1]
             out["loss_critic_end"] = distance_loss(q_end, torch.zeros_like(q_end),
                                                    self.loss_function).mean()
