@@ -246,7 +246,7 @@ def plot_credit(path, agent, cfg: Config) -> None:
         for i in range(values.shape[-1]):
             ax.plot(values[:, i].tolist(), label=f"{group} {i}")
     gap = (credit.get("q_tot") - credit.get("q_tot_end"))[0]
-    ax.plot(gap.tolist(), "k--", label="Q_tot(x_t) - Q_tot(x_T)")
+    ax.plot(gap.tolist(), "k--", label="Q_tot(x_t) - Q_tot(path end)")
     ax.set_xlabel("step t")
     ax.set_ylabel("attributed Q_i(t)")
     ax.set_title(f"QPD credit on {cfg.env}, one greedy episode (seed {cfg.seed})")
