@@ -41,14 +41,32 @@ def per_call(fn, n: int, warmup: int = 5) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def main():
+def recipe_loop_fps(recipe, cfg, agent, frames: int, out: Path) -> float:
+    """frames/s of the recipe's own training loop on ``agent`` for ``frames`` frames (no warm-up,
+    evaluation or checkpoint), its run folder ``out``."""
+    run_cfg = dataclasses.replace(cfg, out=str(out), total_frames=frames, warmup_frames=0,
+                                  eval_every=10**12, checkpoint_every=10**12)
+    run = Run.start("hiro_throughput", run_cfg)
+    collector = recipe.make_collector(run_cfg, agent)
+    t0 = time.perf_counter()
+    step = agent.training_step(warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
+                               high_updates_per_segment=cfg.high_updates_per_segment)
+    train(collector, agent, step, run=run, state=LoopState(),
+          total_frames=frames, eval_every=run_cfg.eval_every,
+          checkpoint_every=run_cfg.checkpoint_every, desc="loop")
+    return frames / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="AntMaze")
     p.add_argument("--frames", type=int, default=3000, help="frames of the timed training loop")
     p.add_argument("--warmup-frames", type=int, default=500,
                    help="untimed loop frames first (with --compile: until dynamo has compiled every variant)")
     p.add_argument("--compile", action="store_true")
-    a = p.parse_args()
+    p.add_argument("--rollout-frames", type=int, default=2_000,
+                   help="frames collected into both buffers before anything is timed")
+    a = p.parse_args(argv)
     recipe = load_recipe("hiro_ant")
     cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else [])])
     torch.manual_seed(0)
@@ -58,7 +76,7 @@ def main():
     # Fill both buffers with real frames so every part runs on real data.
     env = recipe.env_factory(cfg, agent)()
     with torch.no_grad():
-        frames = env.rollout(2_000, agent.policy, break_when_any_done=False)
+        frames = env.rollout(a.rollout_frames, agent.policy, break_when_any_done=False)
     agent.extend(frames)
 
     td = env.reset()
@@ -79,21 +97,10 @@ def main():
     per_frame = t_env + t_policy + t_low * cfg.low_updates_per_frame + t_high / cfg.c
     bound = 1.0 / per_frame
 
-    def loop(frames: int, out: Path) -> float:
-        run_cfg = dataclasses.replace(cfg, out=str(out), total_frames=frames, warmup_frames=0,
-                                      eval_every=10**12, checkpoint_every=10**12)
-        run = Run.start("hiro_throughput", run_cfg)
-        collector = recipe.make_collector(run_cfg, agent)
-        t0 = time.perf_counter()
-        train(collector, agent, recipe.make_step(run_cfg, agent), run=run, state=LoopState(),
-              total_frames=frames, eval_every=run_cfg.eval_every,
-              checkpoint_every=run_cfg.checkpoint_every, desc="loop")
-        return frames / (time.perf_counter() - t0)
-
     with tempfile.TemporaryDirectory() as tmp:
         if a.warmup_frames:
-            loop(a.warmup_frames, Path(tmp) / "warmup")
-        loop_fps = loop(a.frames, Path(tmp) / "timed")
+            recipe_loop_fps(recipe, cfg, agent, a.warmup_frames, Path(tmp) / "warmup")
+        loop_fps = recipe_loop_fps(recipe, cfg, agent, a.frames, Path(tmp) / "timed")
 
     print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
     print(f"  env step            {t_env * 1e3:7.2f} ms")
@@ -103,6 +110,9 @@ def main():
     print(f"  bound               {bound:7.1f} frames/s")
     print(f"  recipe loop         {loop_fps:7.1f} frames/s")
     print(f"  ratio loop / bound  {loop_fps / bound:7.3f}")
+    return {"env_ms": t_env * 1e3, "policy_ms": t_policy * 1e3, "low_update_ms": t_low * 1e3,
+            "high_update_ms": t_high * 1e3, "correction_ms": t_corr * 1e3, "bound": bound,
+            "loop": loop_fps, "ratio": loop_fps / bound}
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ optimiser step to each script; a hierarchy runs two of them, so the step lives h
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import torch
@@ -14,6 +15,18 @@ from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
 
 from torchrl_hrl._checks import check_positive_int
 from torchrl_hrl._state import PartsState
+
+
+def _compiled(fn):
+    """``torch.compile(fn)`` with its own recompile budget where torch has one.
+
+    Dynamo caches compiled code per code object: every updater's bound methods share one, so two
+    levels (or an actor and a critic optimiser each) would count against one limit and, past it,
+    fall back to eager. ``isolate_recompiles`` (recent torch) gives each call its own.
+    """
+    if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
+        return torch.compile(fn, isolate_recompiles=True)
+    return torch.compile(fn)
 
 
 class OffPolicyUpdater(PartsState):
@@ -32,7 +45,10 @@ class OffPolicyUpdater(PartsState):
         gamma: discount, set through ``loss.make_value_estimator``.
         tau: SoftUpdate's rate for the target networks.
         policy_delay: actor and target updates every this many critic updates (TD3: 2).
-        compile: ``torch.compile`` the update step (the first calls are slow while it compiles).
+        compile: ``torch.compile`` the update step: the losses' forward and backward, and apart
+            from them the optimiser steps and the target update (the finite-loss check sits
+            between the two, so a bad batch changes nothing). The first calls are slow while
+            it compiles; :attr:`compiled_graphs` counts the compilations.
         name: used in error messages (for example ``"low"``).
 
     Examples:
@@ -86,12 +102,26 @@ class OffPolicyUpdater(PartsState):
         self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr)
         self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr)
         self.num_updates = 0
-        # torch.compile of the losses' forward and backward. The optimiser steps stay eager:
-        # compiled, they guard on each optimiser's identity, and two levels with an actor and
-        # a critic optimiser each recompile past dynamo's cache limit.
         self.compiled = bool(compile)
-        self._full = torch.compile(self._full_backward) if compile else self._full_backward
-        self._critic = torch.compile(self._critic_backward) if compile else self._critic_backward
+        wrap = _compiled if compile else (lambda fn: fn)
+        self._full, self._critic = wrap(self._full_backward), wrap(self._critic_backward)
+        self._apply_critic, self._apply_all = wrap(self._critic_optim_step), wrap(self._all_optim_step)
+
+    @property
+    def compiled_graphs(self) -> int:
+        """How many graphs dynamo has compiled in this process so far (all updaters together);
+        constant once every variant of the step has run: no recompilation during a run."""
+        from torch._dynamo.utils import counters
+
+        return int(counters["stats"]["unique_graphs"])
+
+    def _critic_optim_step(self) -> None:
+        self.critic_optim.step()
+
+    def _all_optim_step(self) -> None:
+        self.critic_optim.step()
+        self.actor_optim.step()
+        self.target_updater.step()
 
     def _losses(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
         out = self.loss(batch)
@@ -138,9 +168,6 @@ class OffPolicyUpdater(PartsState):
                 f"{self.name or 'loss'}: non-finite loss at update {self.num_updates}: "
                 + ", ".join(f"{k}={v:.4g}" for k, v in values.items())
             )
-        self.critic_optim.step()
-        if update_actor:
-            self.actor_optim.step()
-            self.target_updater.step()
+        (self._apply_all if update_actor else self._apply_critic)()
         self.num_updates += 1
         return out

@@ -1,0 +1,28 @@
+"""benchmarks/hiro_throughput.py and benchmarks/hiro_vs_td3.py run end to end (eager, a few
+frames): the numbers they print come out, positive and consistent."""
+
+from __future__ import annotations
+
+import pytest
+from recipes_util import load_benchmark
+
+throughput = load_benchmark("hiro_throughput")
+versus = load_benchmark("hiro_vs_td3")
+
+
+def test_hiro_throughput_reports_the_parts_the_bound_and_the_loop():
+    out = throughput.main(["--frames", "200", "--warmup-frames", "100", "--rollout-frames", "1100"])
+    parts = ("env_ms", "policy_ms", "low_update_ms", "high_update_ms", "correction_ms")
+    assert all(out[k] > 0 for k in parts)
+    per_frame_ms = out["env_ms"] + out["policy_ms"] + out["low_update_ms"] + out["high_update_ms"] / 10
+    assert out["bound"] == pytest.approx(1e3 / per_frame_ms)
+    assert out["ratio"] == pytest.approx(out["loop"] / out["bound"])
+
+
+def test_hiro_vs_td3_reports_both_loops_and_their_ratio():
+    out = versus.main(["--modes", "eager", "--frames", "100", "--warmup-frames", "100"])
+    row = out["eager"]
+    assert row["td3"] > 0 and row["hiro"] > 0
+    assert row["ratio"] == pytest.approx(row["hiro"] / row["td3"])
+    with pytest.raises(SystemExit, match="multiple of 100"):
+        versus.main(["--frames", "150"])
