@@ -170,6 +170,16 @@ def evaluate(agent: HIRO, cfg: Config, info) -> tuple[dict[str, float], object]:
     return metrics, episode
 
 
+def plot_episode(info, episode, path, *, title: str) -> None:
+    """The torso's x-y path of one evaluation episode, its subgoals and the headline target."""
+    ep = episode.cpu()
+    obs = ep["observation"][:, list(info.GOAL_DIMS)[:2]]
+    positions = torch.cat([obs[:1], ep["next", "observation"][:, :2]])
+    subgoals = (ep["observation"][:, :2] + ep["goal"][:, :2])[ep["goal_refreshed"].squeeze(-1)]
+    target = list(info.EVAL_TARGETS)[-1] if info.EVAL_TARGETS else None
+    plot_task(info, path, positions=positions, subgoals=subgoals, target=target, title=title)
+
+
 def make_collector(cfg: Config, agent: HIRO, frames_done: int = 0,
                    device: torch.device | str = "cpu"):
     """The collector for the frames still to collect, its envs seeded with ``seed + frames_done``.
@@ -260,13 +270,8 @@ def main(cfg: Config) -> dict:
     plot_curves(run.dir / "learning_curve.png", {"HIRO": run.log.series(metric)}, ylabel=metric,
                 title=f"HIRO on {cfg.env}, seed {cfg.seed}")
     if "td" in last_episode:
-        ep = last_episode["td"].cpu()
-        obs = ep["observation"][:, list(info.GOAL_DIMS)[:2]]
-        positions = torch.cat([obs[:1], ep["next", "observation"][:, :2]])
-        subgoals = (ep["observation"][:, :2] + ep["goal"][:, :2])[ep["goal_refreshed"].squeeze(-1)]
-        target = list(info.EVAL_TARGETS)[-1] if not gather else None
-        plot_task(info, run.dir / "trajectory.png", positions=positions, subgoals=subgoals,
-                  target=target, title=f"{cfg.env}: deterministic evaluation episode")
+        plot_episode(info, last_episode["td"], run.dir / "trajectory.png",
+                     title=f"{cfg.env}: deterministic evaluation episode")
     return run.finish({**state.eval_metrics, "frames": state.frames,
                        "wall_seconds": state.wall_seconds,
                        "frames_per_second": state.frames_per_second, "env": cfg.env})
