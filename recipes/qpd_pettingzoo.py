@@ -91,6 +91,8 @@ class Config(RunConfig):
     """QPD: where each episode's integration path ends (torchrl_hrl.objectives.qpd.QPDLoss)."""
     buffer_size: int = 50_000
     """Replay capacity (transitions)."""
+    target_update_interval: int = 0
+    """QMIX/VDN: copy the target networks every this many updates (0: soft updates, tau 0.01)."""
     anneal_frames: int = 50_000
     """Frames over which ε (COMA: the policy's floor) anneals."""
     eval_episodes: int = 10
@@ -117,6 +119,9 @@ def parse_config(argv: list[str]) -> Config:
         if getattr(cfg, name) < 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 1, "
                              f"got {getattr(cfg, name)}")
+    if cfg.target_update_interval < 0:
+        raise SystemExit(f"error: --target-update-interval must be >= 0 (0: soft updates), got "
+                         f"{cfg.target_update_interval}")
     if cfg.max_cycles < 0:
         raise SystemExit(f"error: --max-cycles must be >= 0 (0: the task's own), got {cfg.max_cycles}")
     if cfg.frames_per_batch % cfg.num_envs:
@@ -194,7 +199,9 @@ def make_agent(cfg: Config, env: EnvBase, device):
                     for g in groups}
         policy = TensorDictSequential(*(learner.policy for learner in learners.values()))
         return IndependentGroups(learners, policy)
-    return make_value_decomposition(*specs, groups=groups, mixer=cfg.method, **common)
+    return make_value_decomposition(*specs, groups=groups, mixer=cfg.method,
+                                    target_update_interval=cfg.target_update_interval or None,
+                                    **common)
 
 
 def make_step(agent, cfg: Config):

@@ -86,6 +86,24 @@ def test_one_update_changes_agents_and_mixer(mixer):
         assert any("mixer" in k for k in changed)
 
 
+def test_hard_target_updates_copy_every_interval_steps():
+    torch.manual_seed(0)
+    agent = make_value_decomposition(*specs(), groups=["speaker", "listener"], batch_size=16,
+                                     num_cells=(8,), target_update_interval=3)
+    agent.extend(frames(agent))
+    target = agent.loss.target_local_value_network_params
+    online = agent.loss.local_value_network_params
+    copies = []
+    for step in range(1, 8):
+        before = target.clone()
+        agent.update()
+        if (target == online).all():
+            copies.append(step)
+        else:
+            assert (target == before).all(), f"the target moved without a copy at update {step}"
+    assert copies == [3, 6]
+
+
 def test_vdn_mixes_by_summing_the_chosen_values():
     agent = make_value_decomposition(*specs(), groups=["speaker", "listener"], mixer="vdn",
                                      num_cells=(8,))
@@ -148,6 +166,7 @@ def test_split_inverts_merge_of_actions(sizes, seed):
     (dict(state_key="global"), ValueError, "QMIX reads the global state 'global'"),
     (dict(gamma=1.5), ValueError, "gamma must be a number in"),
     (dict(tau=0.0), ValueError, "tau must be a number in"),
+    (dict(target_update_interval=0), ValueError, "target_update_interval"),
     (dict(num_cells=(0,)), ValueError, "num_cells"),
     (dict(batch_size=0), ValueError, "batch_size"),
     (dict(share_params=1), TypeError, "share_params"),

@@ -31,7 +31,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Composite, LazyTensorStorage, OneHot, TensorDictReplayBuffer
 from torchrl.modules import EGreedyModule, MultiAgentMLP, QMixer, QValueModule, VDNMixer
-from torchrl.objectives import SoftUpdate, ValueEstimators
+from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from torchrl.objectives.multiagent import QMixerLoss
 
 from torchrl_hrl._checks import check_key, check_positive_int
@@ -56,7 +56,8 @@ class ValueDecomposition(PartsState):
             ``"chosen_action_value"``.
         loss (QMixerLoss): TorchRL's loss, with target copies of the Q network and the mixer.
         optimizer (torch.optim.Optimizer): Adam over the Q network and the mixer.
-        target (SoftUpdate): the target copies' update, after every gradient step.
+        target (SoftUpdate or HardUpdate): the target copies' update, stepped after every
+            gradient step (soft, or a copy every ``target_update_interval`` steps).
         buffer (TensorDictReplayBuffer): joint transitions, one per env frame, holding ``keys``.
         explore (EGreedyModule): one annealed ε; each agent draws its own coin and action.
         merge (GroupMerge): lays a tensordict's groups out as the merged group.
@@ -71,7 +72,7 @@ class ValueDecomposition(PartsState):
     mixer: TensorDictModule
     loss: QMixerLoss
     optimizer: torch.optim.Optimizer
-    target: SoftUpdate
+    target: SoftUpdate | HardUpdate
     buffer: TensorDictReplayBuffer
     explore: EGreedyModule
     merge: GroupMerge
@@ -177,6 +178,7 @@ def make_value_decomposition(
     lr: float = 5e-4,
     gamma: float = 0.99,
     tau: float = 0.01,
+    target_update_interval: int | None = None,
     batch_size: int = 32,
     buffer_size: int = 50_000,
     eps_init: float = 1.0,
@@ -210,6 +212,9 @@ def make_value_decomposition(
         lr (float): Adam's learning rate. Defaults to ``5e-4``.
         gamma (float): the discount. Defaults to ``0.99``.
         tau (float): the soft target update's rate. Defaults to ``0.01``.
+        target_update_interval (int, optional): copy the targets every this many gradient
+            steps instead (TorchRL's ``HardUpdate``; EPyMARL's QMIX copies every 200
+            episodes); ``tau`` is then unused. Defaults to ``None`` (soft updates).
         batch_size (int): transitions per gradient step. Defaults to ``32``.
         buffer_size (int): transitions the buffer keeps. Defaults to ``50_000``.
         eps_init, eps_end, anneal_frames: ε falls linearly from ``eps_init`` to ``eps_end`` over
@@ -298,6 +303,13 @@ def make_value_decomposition(
     loss.set_keys(action_value=(merged, "action_value"), local_value=(merged, "chosen_action_value"),
                   global_value="chosen_action_value", action=(merged, "action"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    if target_update_interval is None:
+        target = SoftUpdate(loss, tau=tau)
+    else:
+        # HardUpdate copies when its counter, which starts at 0, reaches the interval: once
+        # every interval + 1 steps.
+        target = HardUpdate(loss, value_network_update_interval=check_positive_int(
+            target_update_interval, "target_update_interval") - 1)
     state = [state_key] if mixer == "qmix" else []
     keys = [(merged, k) for k in ("observation", "action_mask", "action")] + state
     keys += [("next", merged, k) for k in ("observation", "action_mask")]
@@ -307,6 +319,6 @@ def make_value_decomposition(
                                     batch_size=check_positive_int(batch_size, "batch_size"))
     return ValueDecomposition(
         policy=policy, greedy_policy=greedy_policy, qnet=qnet, mixer=mixer_module, loss=loss,
-        optimizer=torch.optim.Adam(loss.parameters(), lr=lr), target=SoftUpdate(loss, tau=tau),
+        optimizer=torch.optim.Adam(loss.parameters(), lr=lr), target=target,
         buffer=buffer, explore=explore, merge=merge, keys=keys,
         state_key=state_key if mixer == "qmix" else None, max_grad_norm=max_grad_norm)
