@@ -401,7 +401,8 @@ class QPDLoss(LossModule):
         return {g: out.get(_in_group(g, self.tensor_keys.action_value)) for g in self.groups}
 
     def _end_point(self, tensordict: TensorDictBase, mask: torch.Tensor) -> TensorDictBase | None:
-        """Each episode's anchored end point ``[N]``: its last step's next observations, no action."""
+        """Each episode's path end ``[N]``: ``"anchored"``, its last step's next observations with
+        no action; ``"origin"``, every feature zero; ``None`` for ``"last_step"``."""
         if self.end == "last_step":
             return None
         last = mask.sum(-1) - 1
