@@ -10,7 +10,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import TD3Loss
 
 from torchrl_hrl.modules.networks import make_actor, make_critic
-from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater
+from torchrl_hrl.objectives.off_policy_updater import OffPolicyUpdater, compiled_graph_count
 
 
 def td3_updater(seed: int = 0, policy_noise: float = 0.2, **kwargs) -> OffPolicyUpdater:
@@ -84,9 +84,9 @@ def test_the_compiled_step_matches_eager_and_compiles_once():
     # their state, and their second ones run the steady-state code.
     for batch in data[:4]:
         torch.testing.assert_close(compiled.step(batch.clone()), eager.step(batch.clone()))
-    graphs = compiled.compiled_graphs
+    graphs = compiled_graph_count()
     assert graphs > 0
     for batch in data[4:]:
         torch.testing.assert_close(compiled.step(batch.clone()), eager.step(batch.clone()))
-    assert compiled.compiled_graphs == graphs, "the compiled step recompiled during the run"
+    assert compiled_graph_count() == graphs, "the compiled step recompiled during the run"
     torch.testing.assert_close(snapshot(compiled)["actor"], snapshot(eager)["actor"])

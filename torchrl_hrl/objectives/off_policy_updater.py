@@ -29,6 +29,14 @@ def _compiled(fn):
     return torch.compile(fn)
 
 
+def compiled_graph_count() -> int:
+    """How many graphs dynamo has compiled in this process so far (every compiled call
+    together): constant once each variant of a compiled step has run, if nothing recompiles."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["stats"]["unique_graphs"])
+
+
 class OffPolicyUpdater(PartsState):
     """Optimises a TorchRL off-policy loss module: critic every step, actor and targets every ``policy_delay``.
 
@@ -48,7 +56,7 @@ class OffPolicyUpdater(PartsState):
         compile: ``torch.compile`` the update step: the losses' forward and backward, and apart
             from them the optimiser steps and the target update (the finite-loss check sits
             between the two, so a bad batch changes nothing). The first calls are slow while
-            it compiles; :attr:`compiled_graphs` counts the compilations.
+            it compiles; :func:`compiled_graph_count` counts the compilations.
         name: used in error messages (for example ``"low"``).
 
     Examples:
@@ -106,14 +114,6 @@ class OffPolicyUpdater(PartsState):
         wrap = _compiled if compile else (lambda fn: fn)
         self._full, self._critic = wrap(self._full_backward), wrap(self._critic_backward)
         self._apply_critic, self._apply_all = wrap(self._critic_optim_step), wrap(self._all_optim_step)
-
-    @property
-    def compiled_graphs(self) -> int:
-        """How many graphs dynamo has compiled in this process so far (all updaters together);
-        constant once every variant of the step has run: no recompilation during a run."""
-        from torch._dynamo.utils import counters
-
-        return int(counters["stats"]["unique_graphs"])
 
     def _critic_optim_step(self) -> None:
         self.critic_optim.step()
