@@ -16,35 +16,37 @@ def usage_snippets(page: str) -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", section, flags=re.S | re.M)
 
 
+def run_snippet(snippet: str, name: str, namespace: dict | None = None) -> dict:
+    """Execute ``snippet`` with FutureWarnings as errors; its namespace.
+
+    TorchRL announces its default changes with FutureWarning: the snippets must pass every such
+    setting explicitly.
+    """
+    namespace = {} if namespace is None else namespace
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        exec(compile(snippet, name, "exec"), namespace)
+    return namespace
+
+
 def test_hiro_usage_snippets_run_without_future_warnings():
     snippets = usage_snippets("hiro.md")
     assert len(snippets) == 2
-    namespace: dict = {}
-    with warnings.catch_warnings():
-        # TorchRL announces its default changes with FutureWarning: the snippets must pass
-        # every such setting explicitly.
-        warnings.simplefilter("error", FutureWarning)
-        exec(compile(snippets[0], "docs/hiro.md: training snippet", "exec"), namespace)
-        assert {"train/low_loss_qvalue", "train/high_loss_qvalue"} <= set(namespace["metrics"])
-        exec(compile(snippets[1], "docs/hiro.md: SAC snippet", "exec"), namespace)
+    namespace = run_snippet(snippets[0], "docs/hiro.md: training snippet")
+    assert {"train/low_loss_qvalue", "train/high_loss_qvalue"} <= set(namespace["metrics"])
+    run_snippet(snippets[1], "docs/hiro.md: SAC snippet", namespace)
     assert {"train/low_loss_alpha", "train/high_loss_alpha"} <= set(namespace["metrics"])
 
 
 def test_igasil_usage_snippet_runs():
     (snippet,) = usage_snippets("igasil.md")
-    namespace: dict = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", FutureWarning)
-        exec(compile(snippet, "docs/igasil.md: usage snippet", "exec"), namespace)
+    namespace = run_snippet(snippet, "docs/igasil.md: usage snippet")
     assert {"loss_discriminator", "loss_actor", "imitation_coef"} <= set(namespace["metrics"])
 
 
 def test_qpd_usage_snippet_runs_and_its_credit_sums_to_the_critics_gap():
     (snippet,) = usage_snippets("qpd.md")
-    namespace: dict = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", FutureWarning)
-        exec(compile(snippet, "docs/qpd.md: usage snippet", "exec"), namespace)
+    namespace = run_snippet(snippet, "docs/qpd.md: usage snippet")
     assert {"loss_critic", "loss_agents", "decomposition_error"} <= set(namespace["metrics"])
     assert namespace["credit"]["agent", "attributed_value"].shape == (4, 25, 3)
     assert namespace["error"] < 1e-3  # Theorem 1 at the default quadrature
