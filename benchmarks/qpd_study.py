@@ -19,17 +19,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 from pathlib import Path
 
-from study_util import mean_std, metric_curve, run_commands, save_figure
+from study_util import mean_std, plot_mean_curves, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import qpd_pettingzoo as recipe  # noqa: E402
 
-from torchrl_hrl.plotting import LINE_STYLES, _pyplot  # noqa: E402
+from torchrl_hrl.plotting import _pyplot  # noqa: E402
 
 KEY = "eval/return"
 
@@ -46,30 +45,10 @@ def command(folder: Path, task: str, method: str, seed: int, frames: int,
             "--total-frames", str(frames), *resume]
 
 
-def mean_curve(runs: list[Path]) -> tuple[list[float], list[float], list[float]]:
-    """Frames logged by every run, the mean of ``eval/return`` there and its std over runs."""
-    curves = [dict(zip(*metric_curve(run, KEY), strict=True)) for run in runs]
-    frames = sorted(set.intersection(*(set(c) for c in curves)))
-    values = [[c[f] for c in curves] for f in frames]
-    return (frames, [statistics.mean(v) for v in values],
-            [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values])
-
-
 def plot_task(path: Path, task: str, runs: dict[str, list[Path]]) -> None:
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for k, (method, folders) in enumerate(runs.items()):
-        frames, mean, std = mean_curve(folders)
-        ax.plot(frames, mean, label=f"{method} ({len(folders)} seeds)", color=f"C{k}",
-                linestyle=LINE_STYLES[k % len(LINE_STYLES)], marker="o", markersize=3)
-        ax.fill_between(frames, [m - s for m, s in zip(mean, std, strict=True)],
-                        [m + s for m, s in zip(mean, std, strict=True)], color=f"C{k}",
-                        alpha=0.15)
-    ax.set_xlabel("frames")
-    ax.set_ylabel(f"{KEY} (mean ± std over seeds)")
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
+    plot_mean_curves(ax, runs, KEY)
     ax.set_title(f"{task}: greedy team return")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
     save_figure(fig, path)
 
 

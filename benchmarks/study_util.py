@@ -9,6 +9,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from torchrl_hrl.plotting import LINE_STYLES
+
 
 def run_commands(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
     """Run ``(log, command)`` pairs, ``jobs`` at a time with one thread each; output appended to ``log``."""
@@ -53,3 +55,27 @@ def metric_curve(run: Path, key: str, x_key: str = "frames") -> tuple[list[float
     with (run / "metrics.csv").open() as f:
         logged = [r for r in csv.DictReader(f) if r.get(key)]
     return [float(r[x_key]) for r in logged], [float(r[key]) for r in logged]
+
+
+def mean_curve(runs: list[Path], key: str) -> tuple[list[float], list[float], list[float]]:
+    """Frames at which every run logged ``key``, the mean over runs there and the std."""
+    curves = [dict(zip(*metric_curve(run, key), strict=True)) for run in runs]
+    frames = sorted(set.intersection(*(set(c) for c in curves)))
+    values = [[c[f] for c in curves] for f in frames]
+    return (frames, [statistics.mean(v) for v in values],
+            [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values])
+
+
+def plot_mean_curves(ax, runs: dict[str, list[Path]], key: str) -> None:
+    """One line per method (the mean of ``key`` over its runs) in a band of ± one std."""
+    for k, (method, folders) in enumerate(runs.items()):
+        frames, mean, std = mean_curve(folders, key)
+        ax.plot(frames, mean, label=f"{method} ({len(folders)} seeds)", color=f"C{k}",
+                linestyle=LINE_STYLES[k % len(LINE_STYLES)], marker="o", markersize=3)
+        ax.fill_between(frames, [m - s for m, s in zip(mean, std, strict=True)],
+                        [m + s for m, s in zip(mean, std, strict=True)], color=f"C{k}",
+                        alpha=0.15)
+    ax.set_xlabel("frames")
+    ax.set_ylabel(f"{key} (mean ± std over seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)

@@ -31,7 +31,10 @@ def load_recipe(name: str):
 
 
 def load_benchmark(name: str):
-    """``benchmarks/<name>.py`` as a module."""
+    """``benchmarks/<name>.py`` as a module (with benchmarks/ importable, as when it is run, for
+    the helpers the study scripts share)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
     return load_script(BENCHMARKS / f"{name}.py", name)
 
 

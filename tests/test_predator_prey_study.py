@@ -1,0 +1,36 @@
+"""benchmarks/predator_prey_study.py on smoke runs: every run, its finals, the curves, resuming."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from recipes_util import load_benchmark
+
+study = load_benchmark("predator_prey_study")
+
+
+def test_the_study_runs_every_method_and_seed_and_reports_them(tmp_path):
+    out = tmp_path / "study"
+    argv = ["--seeds", "1", "--frames", "240", "--out", str(out), "--extra", "--preset", "smoke"]
+    report = study.main(argv)
+    assert [(r["method"], r["seed"], r["frames"]) for r in report["runs"]] == [
+        ("igasil", 0, 240), ("iddpg", 0, 240)]
+    for run in report["runs"]:
+        assert 0.0 <= run["eval/share_11"] <= 1.0 and run["eval/captures"] >= 0.0
+    assert json.loads((out / "results.json").read_text())["runs"] == report["runs"]
+    table = (out / "results.md").read_text().splitlines()
+    assert table[2].startswith("| method | seeds |") and len(table) == 6
+    assert (out / "curves.png").stat().st_size > 0
+    # A finished study runs nothing again: the same finals come back from the summaries.
+    summary = out / "igasil" / "seed0" / "summary.json"
+    stamp = summary.stat().st_mtime_ns
+    assert study.main(argv)["runs"] == report["runs"]
+    assert summary.stat().st_mtime_ns == stamp
+
+
+@pytest.mark.parametrize("argv", [["--methods", "qmix"], ["--seeds", "0"], ["--frames", "0"]])
+def test_bad_flags_are_refused_before_anything_runs(tmp_path, argv):
+    with pytest.raises(SystemExit, match="error"):
+        study.main([*argv, "--out", str(tmp_path / "study")])
+    assert not (tmp_path / "study").exists()
