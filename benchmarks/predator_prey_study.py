@@ -84,7 +84,8 @@ def main(argv: list[str]) -> dict:
             raise SystemExit(f"error: --{name} must be >= 1, got {getattr(args, name)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [(m, s) for m in args.methods for s in range(args.seeds)]
+    # Seed-major: a study cut short still compares the methods on the seeds it finished.
+    runs = [(m, s) for s in range(args.seeds) for m in args.methods]
     todo = [(run_folder(out, m, s) / "log.txt", command(run_folder(out, m, s), m, s, args.frames,
                                                          args.extra))
             for m, s in runs if not (run_folder(out, m, s) / "summary.json").exists()]
