@@ -111,6 +111,9 @@ class Config(RunConfig):
     """ig_credit: episodes kept for training the predictor (the most recent)."""
     aux_weight: float = 0.5
     """ig_credit: weight of the every-step return prediction loss."""
+    return_scale: float = 1.0
+    """ig_credit: the return predictor learns the return divided by this (MuJoCo's returns are
+    in the hundreds to thousands)."""
     ig_steps: int = 32
     """ig_credit: Gauss-Legendre points of integrated gradients."""
     residual: Literal["last", "uniform"] = "last"
@@ -253,7 +256,7 @@ def main(cfg: Config) -> dict:
             residual=cfg.residual, completeness_tol=cfg.completeness_tol,
             unfinished="reward", max_episode_length=episode_steps(cfg),
             capacity=cfg.predictor_capacity, lr=cfg.predictor_lr,
-            aux_weight=cfg.aux_weight).to(run.device)
+            aux_weight=cfg.aux_weight, return_scale=cfg.return_scale).to(run.device)
     agent = Checkpointed(ppo, credit, env)
     state = LoopState.from_dict(run.restore(agent))
     env.set_seed(cfg.seed + state.frames)

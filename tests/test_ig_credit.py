@@ -79,6 +79,44 @@ def test_credit_lands_on_the_step_that_decided_the_return():
     assert credit.fallbacks == 0
 
 
+@pytest.mark.parametrize("scale", [1.0, 250.0])
+def test_return_scale_reads_the_prediction_in_units_of_return(scale):
+    """A predictor whose output is ``G / scale``: the credit is ``G`` at step 3 whatever the scale."""
+    gen = torch.Generator().manual_seed(1)
+    obs = torch.randn(3, 6, 1, generator=gen)
+    reward = torch.zeros(3, 6)
+    reward[:, -1] = scale * obs[:, 3, 0]
+    done = torch.zeros(3, 6, dtype=torch.bool)
+    done[:, -1] = True
+    credit = IGCreditDecomposition(["observation"], 1, predictor=InputAt(3), n_steps=2,
+                                   method="riemann_trapezoid", baseline="zeros",
+                                   return_scale=scale)
+    out = credit(episodes(done, reward, obs))["next", "credit_reward"].squeeze(-1)
+    expected = torch.zeros(3, 6)
+    expected[:, 3] = reward[:, -1]
+    torch.testing.assert_close(out, expected, atol=1e-4 * scale, rtol=1e-5)
+
+
+def test_a_return_scale_lets_the_predictor_fit_returns_in_the_thousands():
+    """Returns near 2,000 (MuJoCo's scale): the same 100 Adam steps leave the predictor's error
+    in the hundreds unscaled and small with ``return_scale=1000``."""
+    n, length = 32, 20
+    gen = torch.Generator().manual_seed(2)
+    obs = torch.randn(n, length, 2, generator=gen)
+    reward = torch.zeros(n, length)
+    reward[:, -1] = 2000.0 + 100.0 * torch.tanh(obs[:, 4, 0])
+    done = torch.zeros(n, length, dtype=torch.bool)
+    done[:, -1] = True
+    errors = {}
+    for scale in (1.0, 1000.0):
+        torch.manual_seed(0)
+        credit = IGCreditDecomposition(["observation"], 2, hidden_size=16, lr=1e-2,
+                                       max_episode_length=length, return_scale=scale)
+        credit.update(episodes(done, reward, obs), num_updates=100)
+        errors[scale] = credit.train_predictor(5)["train/predictor_last_error"]
+    assert errors[1.0] > 500 and errors[1000.0] < 100, errors
+
+
 def test_the_mean_episode_baseline_credits_deviations_from_the_usual():
     """Baseline = the mean stored episode: a clock feature, the same in every episode, gets no
     credit; step 3 gets g(x) - g(mean) and the rest of the return waits at the last step."""

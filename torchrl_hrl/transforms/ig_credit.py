@@ -128,6 +128,10 @@ class IGCreditDecomposition(Transform):
         capacity (int, optional): episodes kept for training. Defaults to ``1000``.
         lr (float, optional): Adam's learning rate for the predictor. Defaults to ``1e-3``.
         aux_weight (float, optional): the weight of the every-step loss. Defaults to ``0.5``.
+        return_scale (float, optional): the predictor learns ``G / return_scale`` and its
+            prediction is read as that many units of return, so that returns in the hundreds
+            or thousands (MuJoCo's) are fitted at the scale of a network's outputs; the credit
+            is in the reward's own units whatever the scale. Defaults to ``1.0``.
         max_rows_per_chunk (int, optional): IG's memory cap (rows per forward/backward).
 
     Attributes:
@@ -172,6 +176,7 @@ class IGCreditDecomposition(Transform):
         capacity: int = 1000,
         lr: float = 1e-3,
         aux_weight: float = 0.5,
+        return_scale: float = 1.0,
         max_rows_per_chunk: int | None = None,
     ):
         if isinstance(in_keys, (str, tuple)) or not in_keys:
@@ -192,6 +197,8 @@ class IGCreditDecomposition(Transform):
             raise ValueError(f"residual must be 'last' or 'uniform', got {residual!r}")
         if unfinished not in ("raise", "reward"):
             raise ValueError(f"unfinished must be 'raise' or 'reward', got {unfinished!r}")
+        if not return_scale > 0:
+            raise ValueError(f"return_scale must be > 0, got {return_scale!r}")
         if not completeness_tol > 0:
             raise ValueError(f"completeness_tol must be > 0, got {completeness_tol!r}")
         if predictor is not None and not isinstance(predictor, nn.Module):
@@ -207,6 +214,7 @@ class IGCreditDecomposition(Transform):
         self.unfinished = unfinished
         self.max_episode_length = check_positive_int(max_episode_length, "max_episode_length")
         self.aux_weight = float(aux_weight)
+        self.return_scale = float(return_scale)
         self.max_rows_per_chunk = max_rows_per_chunk
         self.episode_buffer = ReplayBuffer(
             storage=LazyTensorStorage(check_positive_int(capacity, "capacity")))
@@ -304,7 +312,8 @@ class IGCreditDecomposition(Transform):
                 f"predictor must map [episodes, steps, {self.in_features}] to one return "
                 f"prediction per step [episodes, steps, 1]; for input {tuple(x.shape)} it returned "
                 f"{tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__}")
-        return out.reshape(*x.shape[:2]).gather(1, last.unsqueeze(-1)).squeeze(-1)
+        last_step = out.reshape(*x.shape[:2]).gather(1, last.unsqueeze(-1)).squeeze(-1)
+        return self.return_scale * last_step
 
     def credit(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The per-frame credit ``[*B, T, 1]`` of ``tensordict`` (nothing is written)."""
@@ -394,7 +403,7 @@ class IGCreditDecomposition(Transform):
             x, length, ret = mb["x"][:, :longest], mb["length"], mb["ret"]
             pred = self.predictor(x).reshape(x.shape[0], longest)
             valid = torch.arange(longest, device=device) < length.unsqueeze(-1)
-            err = pred - ret.unsqueeze(-1)
+            err = pred - ret.unsqueeze(-1) / self.return_scale
             last = err.gather(1, (length - 1).unsqueeze(-1)).squeeze(-1)
             every = (err.pow(2) * valid).sum(-1) / length
             loss = last.pow(2).mean() + self.aux_weight * every.mean()
@@ -402,7 +411,7 @@ class IGCreditDecomposition(Transform):
             loss.backward()
             self.optimizer.step()
             sums["loss"] += loss.item()
-            sums["last_error"] += last.abs().mean().item()
+            sums["last_error"] += self.return_scale * last.abs().mean().item()
         return {f"train/predictor_{k}": v / num_updates for k, v in sums.items()}
 
     def update(self, tensordict: TensorDictBase, num_updates: int = 16,
