@@ -111,9 +111,9 @@ class Config(RunConfig):
     """ig_credit: episodes kept for training the predictor (the most recent)."""
     aux_weight: float = 0.5
     """ig_credit: weight of the every-step return prediction loss."""
-    return_scale: float = 1.0
-    """ig_credit: the return predictor learns the return divided by this (MuJoCo's returns are
-    in the hundreds to thousands)."""
+    return_scale: float | None = None
+    """ig_credit: the return predictor learns the return divided by this (default: 1 on the
+    choice task, 100 on MuJoCo, whose delayed returns are in the hundreds to thousands)."""
     ig_steps: int = 32
     """ig_credit: Gauss-Legendre points of integrated gradients."""
     residual: Literal["last", "uniform"] = "last"
@@ -128,6 +128,8 @@ class Config(RunConfig):
                              f"({self.num_envs}), got {self.frames_per_batch}")
         if self.env == "choice" and self.episode_length < 2:
             raise SystemExit(f"--episode-length must be >= 2, got {self.episode_length}")
+        if self.return_scale is not None and not self.return_scale > 0:
+            raise SystemExit(f"--return-scale must be > 0, got {self.return_scale}")
 
 
 PRESETS = {
@@ -185,6 +187,10 @@ class Checkpointed:
         if state["norm"] is not None:
             norm = self.env.transform[-1]
             norm.loc, norm.scale = state["norm"]["loc"].clone(), state["norm"]["scale"].clone()
+
+
+def return_scale(cfg: Config) -> float:
+    return cfg.return_scale or (1.0 if cfg.env == "choice" else 100.0)
 
 
 def eval_episodes(cfg: Config) -> int:
@@ -256,7 +262,7 @@ def main(cfg: Config) -> dict:
             residual=cfg.residual, completeness_tol=cfg.completeness_tol,
             unfinished="reward", max_episode_length=episode_steps(cfg),
             capacity=cfg.predictor_capacity, lr=cfg.predictor_lr,
-            aux_weight=cfg.aux_weight, return_scale=cfg.return_scale).to(run.device)
+            aux_weight=cfg.aux_weight, return_scale=return_scale(cfg)).to(run.device)
     agent = Checkpointed(ppo, credit, env)
     state = LoopState.from_dict(run.restore(agent))
     env.set_seed(cfg.seed + state.frames)

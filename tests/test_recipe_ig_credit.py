@@ -41,10 +41,18 @@ def test_resume_continues_frames_and_metrics(tmp_path):
 @pytest.mark.parametrize(("args", "message"), [
     (["--num-envs", "16", "--frames-per-batch", "100"], "multiple of --num-envs"),
     (["--preset", "huge"], "--preset must be one of"),
+    (["--return-scale", "-1"], "--return-scale must be > 0"),
 ])
 def test_bad_flags_are_refused(args, message):
     with pytest.raises(SystemExit, match=message):
         recipe.parse_config(args)
+
+
+def test_the_return_scale_follows_the_task_unless_given():
+    scale = {env: recipe.return_scale(recipe.parse_config(["--env", env]))
+             for env in ("choice", "halfcheetah", "hopper")}
+    assert scale == {"choice": 1.0, "halfcheetah": 100.0, "hopper": 100.0}
+    assert recipe.return_scale(recipe.parse_config(["--env", "hopper", "--return-scale", "7"])) == 7
 
 
 def final_agreement(tmp_path, method: str, seed: int, episodes: int) -> float:
