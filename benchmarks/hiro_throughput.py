@@ -8,16 +8,21 @@ In one process, on the same env and agent (HIRO's paper settings):
     with the goal correction (sample + correction + TD3 step; one per c frames);
   * the bound: frames/s if a frame cost exactly the sum of its parts;
   * the recipe's loop (torchrl_hrl.training.train with the recipe's step) on the same agent, frames/s;
-  * the ratio loop / bound (the target is >= 0.85).
+  * the ratio loop / bound (the target is >= 0.85);
+  * the same updates and samples timed again inside the timed loop (per call), where they run
+    interleaved with the env and the collector instead of in a tight loop on warm caches, and
+    the loop's time not spent in them ("rest", per frame).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import sys
 import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import torch
@@ -39,6 +44,31 @@ def per_call(fn, n: int, warmup: int = 5) -> float:
     for _ in range(n):
         fn()
     return (time.perf_counter() - t0) / n
+
+
+@contextlib.contextmanager
+def timed_calls(methods: dict[str, tuple[object, str]]):
+    """Times every call of ``obj.name`` for each ``label: (obj, name)`` while inside; yields
+    ``{label: [seconds, calls]}`` (the methods are restored on the way out)."""
+    totals = defaultdict(lambda: [0.0, 0])
+
+    def timed(label, fn):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                totals[label][0] += time.perf_counter() - t0
+                totals[label][1] += 1
+        return call
+
+    for label, (obj, name) in methods.items():
+        setattr(obj, name, timed(label, getattr(obj, name)))
+    try:
+        yield totals
+    finally:
+        for obj, name in methods.values():
+            delattr(obj, name)  # the instance attribute goes; the class's method shows again
 
 
 def recipe_loop_fps(recipe, cfg, agent, frames: int, out: Path) -> float:
@@ -100,7 +130,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         if a.warmup_frames:
             recipe_loop_fps(recipe, cfg, agent, a.warmup_frames, Path(tmp) / "warmup")
-        loop_fps = recipe_loop_fps(recipe, cfg, agent, a.frames, Path(tmp) / "timed")
+        parts = {"low_update": (agent.low_updater, "step"), "low_sample": (agent.low_buffer, "sample"),
+                 "high_update": (agent.high_updater, "step"),
+                 "high_sample": (agent.high_buffer, "sample")}
+        with timed_calls(parts) as in_loop:
+            t0 = time.perf_counter()
+            loop_fps = recipe_loop_fps(recipe, cfg, agent, a.frames, Path(tmp) / "timed")
+            loop_seconds = time.perf_counter() - t0
+        in_loop_ms = {k: sec / max(n, 1) * 1e3 for k, (sec, n) in in_loop.items()}
+        rest_ms = (loop_seconds - sum(sec for sec, _ in in_loop.values())) / a.frames * 1e3
 
     print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
     print(f"  env step            {t_env * 1e3:7.2f} ms")
@@ -110,7 +148,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(f"  bound               {bound:7.1f} frames/s")
     print(f"  recipe loop         {loop_fps:7.1f} frames/s")
     print(f"  ratio loop / bound  {loop_fps / bound:7.3f}")
-    return {"env_ms": t_env * 1e3, "policy_ms": t_policy * 1e3, "low_update_ms": t_low * 1e3,
+    print("  inside the timed loop, per call: " + ", ".join(
+        f"{k.replace('_', ' ')} {v:.2f} ms" for k, v in sorted(in_loop_ms.items()))
+        + f"; the rest {rest_ms:.2f} ms a frame")
+    return {**{f"in_loop_{k}_ms": v for k, v in in_loop_ms.items()}, "in_loop_rest_ms": rest_ms,
+            "env_ms": t_env * 1e3, "policy_ms": t_policy * 1e3, "low_update_ms": t_low * 1e3,
             "high_update_ms": t_high * 1e3, "correction_ms": t_corr * 1e3, "bound": bound,
             "loop": loop_fps, "ratio": loop_fps / bound}
 

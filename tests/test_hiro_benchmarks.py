@@ -17,6 +17,12 @@ def test_hiro_throughput_reports_the_parts_the_bound_and_the_loop():
     per_frame_ms = out["env_ms"] + out["policy_ms"] + out["low_update_ms"] + out["high_update_ms"] / 10
     assert out["bound"] == pytest.approx(1e3 / per_frame_ms)
     assert out["ratio"] == pytest.approx(out["loop"] / out["bound"])
+    in_loop = ("in_loop_low_update_ms", "in_loop_low_sample_ms", "in_loop_high_update_ms",
+               "in_loop_high_sample_ms", "in_loop_rest_ms")
+    assert all(out[k] > 0 for k in in_loop)
+    # the parts timed inside the loop fit in the loop's own time per frame
+    loop_ms = 1e3 / out["loop"]
+    assert out["in_loop_low_update_ms"] + out["in_loop_rest_ms"] < loop_ms
 
 
 def test_hiro_vs_td3_reports_both_loops_and_their_ratio():
@@ -26,3 +32,15 @@ def test_hiro_vs_td3_reports_both_loops_and_their_ratio():
     assert row["ratio"] == pytest.approx(row["hiro"] / row["td3"])
     with pytest.raises(SystemExit, match="multiple of 100"):
         versus.main(["--frames", "150"])
+
+
+def test_timed_calls_counts_each_call_and_restores_the_method():
+    class Box:
+        def get(self, x):
+            return x + 1
+
+    box = Box()
+    with throughput.timed_calls({"get": (box, "get")}) as totals:
+        assert [box.get(i) for i in range(3)] == [1, 2, 3]
+    assert totals["get"][1] == 3 and totals["get"][0] >= 0.0
+    assert "get" not in vars(box) and box.get(1) == 2
