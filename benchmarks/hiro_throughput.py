@@ -1,6 +1,7 @@
 """HIRO's training throughput on an Ant task against the bound made of its parts.
 
     python benchmarks/hiro_throughput.py [--env AntMaze] [--frames 3000] [--compile]
+    python benchmarks/hiro_throughput.py --extra --correction-dtype bfloat16   # any recipe flag
 
 In one process, on the same env and agent (HIRO's paper settings):
   * the parts, each timed on its own: one env step (with HIRO's transforms), one policy
@@ -96,9 +97,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     p.add_argument("--compile", action="store_true")
     p.add_argument("--rollout-frames", type=int, default=2_000,
                    help="frames collected into both buffers before anything is timed")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
+                   help="flags passed on to recipes/hiro_ant.py's config, e.g. --extra --c 5")
     a = p.parse_args(argv)
     recipe = load_recipe("hiro_ant")
-    cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else [])])
+    cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else []), *a.extra])
     torch.manual_seed(0)
     info = recipe.task(cfg)
     agent = recipe.build_agent(cfg, info)
@@ -140,7 +143,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         in_loop_ms = {k: sec / max(n, 1) * 1e3 for k, (sec, n) in in_loop.items()}
         rest_ms = (loop_seconds - sum(sec for sec, _ in in_loop.values())) / a.frames * 1e3
 
-    print(f"env {a.env}, compile={a.compile}, torch threads={torch.get_num_threads()}")
+    print(f"env {a.env}, compile={a.compile}, recipe flags {a.extra}, "
+          f"torch threads={torch.get_num_threads()}")
     print(f"  env step            {t_env * 1e3:7.2f} ms")
     print(f"  policy forward      {t_policy * 1e3:7.2f} ms")
     print(f"  low update          {t_low * 1e3:7.2f} ms  (x {cfg.low_updates_per_frame:g} per frame)")

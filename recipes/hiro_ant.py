@@ -90,7 +90,12 @@ class Config(RunConfig):
     """The high level's reward: this times the segment's summed env reward."""
     correction: bool = True
     """HIRO's off-policy goal correction (--no-correction: the ablation)."""
+    correction_dtype: Literal["float32", "bfloat16"] = "float32"
+    """The correction's candidate scoring in this dtype (bfloat16: faster on CPUs with AMX)."""
 
+
+#: --correction-dtype: float32 is the actor's own (no autocast).
+CORRECTION_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 
 PRESETS = {
     "paper": {},
@@ -237,7 +242,8 @@ def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
                         batch_size=cfg.batch_size, buffer_size=cfg.buffer_size,
                         compile=cfg.compile),
         low_sigma=cfg.low_sigma, high_sigma=cfg.high_sigma, high_reward_scale=cfg.high_reward_scale,
-        correction=cfg.correction, device=device,
+        correction=cfg.correction, correction_dtype=CORRECTION_DTYPES[cfg.correction_dtype],
+        device=device,
     )
 
 

@@ -171,6 +171,45 @@ def test_picks_a_candidate_closer_to_the_true_goal_than_the_displacement():
     assert closer.all()
 
 
+def test_bfloat16_autocast_scores_like_float32_and_still_recovers_the_true_goal():
+    """The actor's forward in bfloat16 (``autocast_dtype``): scores within bfloat16's rounding of
+    float32's, the chosen candidate within that of float32's best, and a wrong stored goal is
+    still replaced by the true one."""
+    actor = _actor(_Net(2))
+    s0, g_true = _inputs(64, seed=1)
+    td = _rollout(actor, s0, g_true, c=5)
+    td["next", "observation"][:, GOAL_DIMS] = s0[:, GOAL_DIMS] + g_true
+    td["goal"] = -g_true + 0.5
+    exact, fast = _correction(actor), _correction(actor, autocast_dtype=torch.bfloat16)
+    candidates = exact.sample_candidates(td["observation"], td["goal"], td["next", "observation"])
+    s32 = exact.score_candidates(td, candidates)
+    s16 = fast.score_candidates(td, candidates)
+    assert s16.dtype == torch.float32
+    torch.testing.assert_close(s16, s32, rtol=0.05, atol=0.05)
+    best16 = s32.gather(-1, s16.argmax(-1, keepdim=True)).squeeze(-1)
+    assert (s32.max(-1).values - best16 <= 0.05 + 0.05 * s32.max(-1).values.abs()).all()
+    out = fast(td)
+    assert (out["correction", "index"] == 1).all()
+    torch.testing.assert_close(out["goal"], g_true)
+
+
+def test_autocast_dtype_reaches_the_actor_and_is_checked():
+    seen = []
+
+    class Probe(nn.Module):
+        def forward(self, observation, goal):
+            seen.append(torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu"))
+            return torch.zeros(*goal.shape[:-1], ACT_DIM)
+
+    s0, goal = _inputs(4)
+    td = _rollout(_actor(_Net(1)), s0, goal, c=3)
+    _correction(_actor(Probe()), autocast_dtype=torch.bfloat16)(td.clone())
+    _correction(_actor(Probe()))(td.clone())
+    assert seen == [torch.bfloat16, False]
+    with pytest.raises(TypeError, match="autocast_dtype"):
+        _correction(_actor(Probe()), autocast_dtype="bfloat16")
+
+
 # ------------------------------------------------------------------ (2) changed low level
 def test_relabels_when_the_low_level_has_changed():
     net_a = _Net(4)

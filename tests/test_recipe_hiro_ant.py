@@ -43,6 +43,13 @@ def test_goal_space_flag_sets_the_goals_and_the_intrinsic_reward(space, dims):
     env.close()
 
 
+@pytest.mark.parametrize(("flag", "dtype"), [("float32", None), ("bfloat16", torch.bfloat16)])
+def test_correction_dtype_flag_reaches_the_correction(flag, dtype):
+    cfg = recipe.parse_config(["--preset", "smoke", "--correction-dtype", flag])
+    agent = recipe.build_agent(cfg, recipe.task(cfg))
+    assert agent.high_buffer.transform[-1].autocast_dtype is dtype
+
+
 def test_resume_continues_frames_and_metrics(tmp_path):
     _, after = resumed(recipe, tiny, tmp_path / "run", 300, 600, eval_every=300,
                        checkpoint_every=300)

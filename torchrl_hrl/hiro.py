@@ -451,6 +451,7 @@ def make_hiro(
     intrinsic_scale: float = 1.0,
     num_candidates: int = 8,
     correction: bool = True,
+    correction_dtype: torch.dtype | None = None,
     low_loss: LossFactory | None = None,
     high_loss: LossFactory | None = None,
     low_actor_kind: ActorKind = "deterministic",
@@ -486,6 +487,10 @@ def make_hiro(
         num_candidates (int): Gaussian candidates of the goal correction (plus the original and
             the difference).
         correction (bool): ``False`` disables the off-policy correction (the ablation).
+        correction_dtype (torch.dtype, optional): the correction's candidate scoring under
+            ``torch.autocast`` in this dtype (``torch.bfloat16``: several times faster where the
+            CPU has AMX, or on a GPU); see :class:`~torchrl_hrl.transforms.OffPolicyGoalCorrection`'s
+            ``autocast_dtype``. Defaults to ``None`` (float32).
         low_loss / high_loss: factories ``(actor, critic, action_spec) -> LossModule``;
             default :func:`td3_loss_factory` with ``td3``'s target noise. Any TorchRL
             actor-critic loss whose inputs match works, for example ``lambda a, q, spec:
@@ -625,7 +630,7 @@ def make_hiro(
         correction_transform = OffPolicyGoalCorrection(
             low_actor, goal_dims, goal_low, goal_high, corr_low, corr_high,
             num_candidates=num_candidates, observation_key=observation_key, goal_key=goal_key,
-            action_key=action_key,
+            action_key=action_key, autocast_dtype=correction_dtype,
         )
     low_keys = [observation_key, goal_key, action_key,
                 ("next", observation_key), ("next", goal_key), ("next", intrinsic_key),

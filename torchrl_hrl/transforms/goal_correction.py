@@ -124,6 +124,12 @@ class OffPolicyGoalCorrection(Transform):
             beside ``goal_key`` (``(group, "correction")`` for a goal ``(group, "goal")``).
         generator (torch.Generator, optional): source of the Gaussian candidates; the
             global RNG if ``None``.
+        autocast_dtype (torch.dtype, optional): run the low actor's one big forward (``N x K x
+            c`` rows, the correction's whole cost) under ``torch.autocast`` in this dtype, e.g.
+            ``torch.bfloat16``, which CPUs with AMX and GPUs run several times faster; the error
+            and the scores stay in float32. The choice among candidates can then differ from
+            float32's where two candidates score within bfloat16's rounding of each other.
+            Defaults to ``None`` (the actor's own dtype).
 
     Raises:
         ValueError: at construction for bad goal dims, bound shapes, empty boxes,
@@ -189,7 +195,13 @@ class OffPolicyGoalCorrection(Transform):
         segment_mask_key: NestedKey = ("segment", "mask"),
         correction_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
+        autocast_dtype: torch.dtype | None = None,
     ):
+        if autocast_dtype is not None and not (isinstance(autocast_dtype, torch.dtype)
+                                               and autocast_dtype.is_floating_point):
+            raise TypeError(f"autocast_dtype must be a floating torch.dtype or None, got "
+                            f"{autocast_dtype!r}")
+        self.autocast_dtype = autocast_dtype
         self.observation_key = check_key(observation_key, "observation_key")
         self.goal_key = check_key(goal_key, "goal_key")
         self.action_key = check_key(action_key, "action_key")
@@ -400,8 +412,11 @@ class OffPolicyGoalCorrection(Transform):
             batch_size=[n, k, c],
             device=seg_obs.device,
         )
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), torch.autocast(
+                seg_obs.device.type, dtype=self.autocast_dtype or seg_obs.dtype,
+                enabled=self.autocast_dtype is not None):
             mu = self._low_actor(inputs).get(self.action_key)
+        mu = mu.to(seg_obs.dtype)
         if mu.shape != (n, k, c, act_dim):
             raise ValueError(
                 f"low_actor wrote {self.action_key!r} of shape {tuple(mu.shape)} for inputs of batch "
