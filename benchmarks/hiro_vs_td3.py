@@ -2,6 +2,7 @@
 
     python benchmarks/hiro_vs_td3.py                       # AntMaze, both modes, 2,000 timed frames each
     python benchmarks/hiro_vs_td3.py --modes eager --frames 500 --warmup-frames 200
+    python benchmarks/hiro_vs_td3.py --extra --correction-dtype bfloat16   # HIRO with a recipe flag
 
 The baseline is what a user would write on top of TorchRL for one level: the same env
 (``torchrl_hrl/<env>-v0`` through the recipe's env builder, no HIRO transforms; the policy reads
@@ -96,14 +97,15 @@ class TD3Baseline:
         return frames / elapsed
 
 
-def measure(env: str, mode: str, frames: int, warmup: int) -> dict[str, float]:
+def measure(env: str, mode: str, frames: int, warmup: int,
+            extra: tuple[str, ...] = ()) -> dict[str, float]:
     recipe = load_recipe("hiro_ant")
     compiled = mode == "compiled"
     torch.manual_seed(0)
     td3 = TD3Baseline(recipe, recipe.parse_config(["--env", env]), compiled=compiled)
     td3.run(max(warmup, FRAMES_PER_BATCH))  # fills the buffer past a batch and compiles
     td3_fps = td3.run(frames)
-    cfg = recipe.parse_config(["--env", env, *(["--compile"] if compiled else [])])
+    cfg = recipe.parse_config(["--env", env, *(["--compile"] if compiled else []), *extra])
     torch.manual_seed(0)
     agent = recipe.build_agent(cfg, recipe.task(cfg))
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,12 +125,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     p.add_argument("--frames", type=int, default=2_000, help="timed frames of each loop")
     p.add_argument("--warmup-frames", type=int, default=500, help="untimed frames of each loop first")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
+                   help="flags for the HIRO side (recipes/hiro_ant.py), e.g. --extra --c 5")
     a = p.parse_args(argv)
     if a.frames < FRAMES_PER_BATCH or a.frames % FRAMES_PER_BATCH:
         raise SystemExit(f"error: --frames must be a positive multiple of {FRAMES_PER_BATCH}, got {a.frames}")
-    results = {mode: measure(a.env, mode, a.frames, a.warmup_frames) for mode in a.modes}
+    results = {mode: measure(a.env, mode, a.frames, a.warmup_frames, tuple(a.extra))
+               for mode in a.modes}
     print(f"env {a.env}, torch {torch.__version__}, torch threads {torch.get_num_threads()}, "
-          f"{a.frames} timed frames after {a.warmup_frames}")
+          f"{a.frames} timed frames after {a.warmup_frames}, HIRO flags {a.extra}")
     print("| mode | TorchRL TD3, frames/s | HIRO loop, frames/s | HIRO / TD3 |")
     print("|---|---|---|---|")
     for mode, r in results.items():
