@@ -23,7 +23,14 @@ import json
 import sys
 from pathlib import Path
 
-from study_util import mean_std, plot_mean_curves, run_commands, save_figure
+from study_util import (
+    add_study_flags,
+    check_study_flags,
+    mean_std,
+    plot_mean_curves,
+    run_missing,
+    save_figure,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -69,28 +76,19 @@ def plot(path: Path, runs: dict[str, list[Path]]) -> None:
 def main(argv: list[str]) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--methods", nargs="+", default=["igasil", "iddpg"])
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=300_000)
-    p.add_argument("--out", default="runs/predator_prey_study")
-    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one torch thread each)")
-    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
-                   help="flags passed on to every run, e.g. --extra --imitation-coef 2")
+    add_study_flags(p, seeds=3, frames=300_000, out="runs/predator_prey_study",
+                    extra_example="--imitation-coef 2")
     args = p.parse_args(argv)
     bad = [m for m in args.methods if m not in recipe.METHODS]
     if bad:
         raise SystemExit(f"error: unknown methods {bad} (methods {recipe.METHODS})")
-    for name in ("seeds", "frames", "jobs"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"error: --{name} must be >= 1, got {getattr(args, name)}")
+    check_study_flags(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # Seed-major: a study cut short still compares the methods on the seeds it finished.
     runs = [(m, s) for s in range(args.seeds) for m in args.methods]
-    todo = [(run_folder(out, m, s) / "log.txt", command(run_folder(out, m, s), m, s, args.frames,
-                                                         args.extra))
-            for m, s in runs if not (run_folder(out, m, s) / "summary.json").exists()]
-    print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
-    run_commands(todo, args.jobs)
+    run_missing([(run_folder(out, m, s), command(run_folder(out, m, s), m, s, args.frames,
+                                                  args.extra)) for m, s in runs], args.jobs)
     results = []
     for method, seed in runs:
         summary = json.loads((run_folder(out, method, seed) / "summary.json").read_text())

@@ -22,7 +22,14 @@ import json
 import sys
 from pathlib import Path
 
-from study_util import mean_std, plot_mean_curves, run_commands, save_figure
+from study_util import (
+    add_study_flags,
+    check_study_flags,
+    mean_std,
+    plot_mean_curves,
+    run_missing,
+    save_figure,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -67,32 +74,20 @@ def main(argv: list[str]) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["spread", "speaker_listener"])
     p.add_argument("--methods", nargs="+", default=list(recipe.METHODS))
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=150_000)
-    p.add_argument("--out", default="runs/qpd_study")
-    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one torch thread each)")
-    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
-                   help="flags passed on to every run, e.g. --extra --num-envs 8")
+    add_study_flags(p, seeds=3, frames=150_000, out="runs/qpd_study",
+                    extra_example="--num-envs 8")
     args = p.parse_args(argv)
     bad = [t for t in args.envs if t not in recipe.TASKS]
     bad += [m for m in args.methods if m not in recipe.METHODS]
     if bad:
         raise SystemExit(f"error: unknown tasks/methods {bad} (tasks {recipe.TASKS}, methods "
                          f"{recipe.METHODS})")
-    for name in ("seeds", "frames", "jobs"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"error: --{name} must be >= 1, got {getattr(args, name)}")
+    check_study_flags(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(t, m, s) for t in args.envs for m in args.methods for s in range(args.seeds)]
-    todo = []
-    for task, method, seed in runs:
-        folder = run_folder(out, task, method, seed)
-        if not (folder / "summary.json").exists():
-            todo.append((folder / "log.txt",
-                         command(folder, task, method, seed, args.frames, args.extra)))
-    print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
-    run_commands(todo, args.jobs)
+    run_missing([(run_folder(out, t, m, s), command(run_folder(out, t, m, s), t, m, s, args.frames,
+                                                     args.extra)) for t, m, s in runs], args.jobs)
     results = []
     for task, method, seed in runs:
         summary = json.loads((run_folder(out, task, method, seed) / "summary.json").read_text())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import os
 import statistics
@@ -32,6 +33,32 @@ def run_commands(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
                     failed.append(str(log))
     if failed:
         raise SystemExit(f"{len(failed)} run(s) failed, see {', '.join(failed)}")
+
+
+def add_study_flags(p: argparse.ArgumentParser, *, seeds: int, frames: int, out: str,
+                    extra_example: str) -> None:
+    """The flags every seeds-x-methods study takes: --seeds --frames --out --jobs --extra."""
+    p.add_argument("--seeds", type=int, default=seeds)
+    p.add_argument("--frames", type=int, default=frames)
+    p.add_argument("--out", default=out)
+    p.add_argument("--jobs", type=int, default=2, help="runs at a time (one torch thread each)")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
+                   help=f"flags passed on to every run, e.g. --extra {extra_example}")
+
+
+def check_study_flags(args: argparse.Namespace) -> None:
+    for name in ("seeds", "frames", "jobs"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"error: --{name} must be >= 1, got {getattr(args, name)}")
+
+
+def run_missing(runs: list[tuple[Path, list[str]]], jobs: int) -> None:
+    """Runs each ``(folder, command)`` whose folder holds no summary.json yet (its log in the
+    folder), ``jobs`` at a time; finished runs are kept as they are."""
+    todo = [(folder / "log.txt", cmd) for folder, cmd in runs
+            if not (folder / "summary.json").exists()]
+    print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
+    run_commands(todo, jobs)
 
 
 def mean_std(xs: list[float], fmt: str = ".3f") -> str:
