@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import statistics
 import sys
 from pathlib import Path
 
-from study_util import mean_std, metric_curve, run_commands, save_figure
+from study_util import clear_unresumable, mean_std, metric_curve, run_commands, save_figure
 
 ROOT = Path(__file__).resolve().parent.parent
 STUDY_FLAGS = ["--preset", "paper"]
@@ -37,12 +36,6 @@ def command(path: Path, env: str, method: str, seed: int, extra: list[str]) -> l
     cmd = [sys.executable, str(ROOT / "recipes" / "gasil_mujoco.py"), *STUDY_FLAGS, "--env", env,
            "--method", method, "--seed", str(seed), "--out", str(path), *extra]
     return cmd + (["--resume"] if (path / "checkpoint.pt").exists() else [])
-
-
-def clear_unresumable(path: Path) -> None:
-    """Remove a run folder without a checkpoint: the recipe refuses to write over its metrics.csv."""
-    if path.is_dir() and not (path / "checkpoint.pt").exists():
-        shutil.rmtree(path)
 
 
 def report(out: Path, envs: list[str], methods: list[str], seeds: list[int], plot_dir: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shutil
 import statistics
 import subprocess
 import time
@@ -52,11 +53,21 @@ def check_study_flags(args: argparse.Namespace) -> None:
             raise SystemExit(f"error: --{name} must be >= 1, got {getattr(args, name)}")
 
 
+def clear_unresumable(path: Path) -> None:
+    """Remove a run folder without a checkpoint (a run cut before its first one): the recipes
+    refuse to write over its metrics.csv, and there is nothing in it to resume."""
+    if path.is_dir() and not (path / "checkpoint.pt").exists():
+        shutil.rmtree(path)
+
+
 def run_missing(runs: list[tuple[Path, list[str]]], jobs: int) -> None:
     """Runs each ``(folder, command)`` whose folder holds no summary.json yet (its log in the
-    folder), ``jobs`` at a time; finished runs are kept as they are."""
+    folder), ``jobs`` at a time; finished runs are kept as they are, and an unfinished one
+    without a checkpoint starts over."""
     todo = [(folder / "log.txt", cmd) for folder, cmd in runs
             if not (folder / "summary.json").exists()]
+    for log, _ in todo:
+        clear_unresumable(log.parent)
     print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
     run_commands(todo, jobs)
 

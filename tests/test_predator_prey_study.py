@@ -12,6 +12,9 @@ study = load_benchmark("predator_prey_study")
 
 def test_the_study_runs_every_method_and_seed_and_reports_them(tmp_path):
     out = tmp_path / "study"
+    cut = out / "iddpg" / "seed0"  # a run cut before its first checkpoint: it starts over
+    cut.mkdir(parents=True)
+    (cut / "metrics.csv").write_text("frames\n60\n")
     argv = ["--seeds", "1", "--frames", "240", "--out", str(out), "--extra", "--preset", "smoke"]
     report = study.main(argv)
     assert [(r["method"], r["seed"], r["frames"]) for r in report["runs"]] == [
