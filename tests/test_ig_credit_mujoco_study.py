@@ -1,0 +1,36 @@
+"""benchmarks/ig_credit_mujoco_study.py on smoke runs: both methods, the table with its ratio."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from recipes_util import load_benchmark
+
+study = load_benchmark("ig_credit_mujoco_study")
+
+
+def test_the_study_runs_both_methods_and_reports_their_ratio(tmp_path):
+    out = tmp_path / "study"
+    report = study.main(["--envs", "hopper", "--seeds", "1", "--frames", "400", "--out", str(out),
+                         "--extra", "--preset", "smoke", "--max-episode-steps", "50"])
+    assert [(r["env"], r["method"], r["frames"]) for r in report["runs"]] == [
+        ("hopper", "ppo", 400), ("hopper", "ig_credit", 400)]
+    assert json.loads((out / "results.json").read_text())["runs"] == report["runs"]
+    text = (out / "results.md").read_text()
+    assert "| delayed hopper | ig_credit | 1 |" in text and "ratio of means" in text
+    assert (out / "hopper.png").stat().st_size > 0
+
+
+def test_the_ratio_row_says_when_it_cannot_be_a_ratio():
+    rows = [{"env": "e", "method": m, "return": r, "wall_seconds": 1.0}
+            for m, r in (("ppo", 100.0), ("ppo", 300.0), ("ig_credit", 500.0))]
+    assert "**2.50**" in study.table(rows, ["e"], ["ppo", "ig_credit"])
+    rows[0]["return"] = rows[1]["return"] = -5.0
+    assert "n/a" in study.table(rows, ["e"], ["ppo", "ig_credit"])
+
+
+@pytest.mark.parametrize("argv", [["--envs", "choice"], ["--methods", "gasil"], ["--seeds", "0"]])
+def test_bad_flags_are_refused(tmp_path, argv):
+    with pytest.raises(SystemExit, match="error"):
+        study.main([*argv, "--out", str(tmp_path / "study")])
