@@ -146,10 +146,11 @@ def env_factory(cfg: Config, agent: HIRO) -> Callable[..., EnvBase]:
     return functools.partial(base_env_factory(cfg), transforms=agent.make_transforms)
 
 
-def evaluate(agent: HIRO, cfg: Config, info) -> tuple[dict[str, float], object]:
-    """Deterministic episodes at each evaluation target; the headline target's success is eval/success."""
+def evaluate(agent: HIRO, cfg: Config, info, targets=None) -> tuple[dict[str, float], object]:
+    """Deterministic episodes at each evaluation target (``targets``, default the task's); the
+    last target's success is eval/success and its last episode is returned."""
     metrics, episode = {}, None
-    targets = list(info.EVAL_TARGETS) or [None]
+    targets = list(info.EVAL_TARGETS if targets is None else targets) or [None]
     make_env = env_factory(cfg, agent)
     for i, target in enumerate(targets):
         env = make_env(target=target)
@@ -175,13 +176,15 @@ def evaluate(agent: HIRO, cfg: Config, info) -> tuple[dict[str, float], object]:
     return metrics, episode
 
 
-def plot_episode(info, episode, path, *, title: str) -> None:
-    """The torso's x-y path of one evaluation episode, its subgoals and the headline target."""
+def plot_episode(info, episode, path, *, title: str, target=None) -> None:
+    """The torso's x-y path of one evaluation episode, its subgoals and its target (default the
+    task's headline target)."""
     ep = episode.cpu()
     obs = ep["observation"][:, list(info.GOAL_DIMS)[:2]]
     positions = torch.cat([obs[:1], ep["next", "observation"][:, :2]])
     subgoals = (ep["observation"][:, :2] + ep["goal"][:, :2])[ep["goal_refreshed"].squeeze(-1)]
-    target = list(info.EVAL_TARGETS)[-1] if info.EVAL_TARGETS else None
+    if target is None and info.EVAL_TARGETS:
+        target = list(info.EVAL_TARGETS)[-1]
     plot_task(info, path, positions=positions, subgoals=subgoals, target=target, title=title)
 
 

@@ -24,6 +24,11 @@ def test_the_checkpoint_evaluates_as_the_run_did(tmp_path):
     for key, value in out.items():
         if key.startswith("eval/"):
             assert value == pytest.approx(float(logged[key]), rel=1e-5), key
+    # one target alone: the same episodes there, and nothing of the other targets
+    one = trajectory.main([str(run), "--out", str(tmp_path / "one.png"), "--target", "16", "0"])
+    assert one["eval/success"] == one["eval/success_16_0"] == out["eval/success_16_0"]
+    assert one["eval/final_distance_16_0"] == pytest.approx(out["eval/final_distance_16_0"])
+    assert "eval/success_0_16" not in one and (tmp_path / "one.png").stat().st_size > 0
 
 
 def test_a_folder_without_a_run_is_refused(tmp_path):
