@@ -7,7 +7,9 @@ actions, one process, one torch thread:
   * raw: the PettingZoo ``parallel_env()``, stepped with a dict of uniform discrete actions
     drawn from numpy;
   * torchrl: ``PettingZooWrapper(parallel_env(), categorical_actions=False)`` stepped by
-    ``env.rollout(frames, break_when_any_done=False)`` with its random one-hot actions.
+    ``env.rollout(frames, break_when_any_done=False)`` with its random one-hot actions;
+  * project: the same through ``wrap_parallel_env`` (what the recipes use: the wrapper with
+    direct reads of the agent lists, ``DirectAgentsPettingZooWrapper``).
 Each is repeated ``--repeats`` times, interleaved; the median is printed as wall-clock frames/s
 and as frames per CPU second of this process (steadier on a shared machine).
 """
@@ -24,6 +26,7 @@ import torch
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from tqdm import tqdm
 
+from torchrl_hrl.envs.pettingzoo_envs import wrap_parallel_env
 from torchrl_hrl.envs.predator_prey import parallel_env
 
 
@@ -50,6 +53,12 @@ def torchrl_run(frames: int, seed: int) -> None:
     env.rollout(frames, break_when_any_done=False)
 
 
+def project_run(frames: int, seed: int) -> None:
+    torch.manual_seed(seed)
+    env = wrap_parallel_env(parallel_env(), seed=seed)
+    env.rollout(frames, break_when_any_done=False)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=6000)
@@ -60,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--frames and --repeats must be >= 1")
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-    runs = {"raw": raw_run, "torchrl": torchrl_run}
+    runs = {"raw": raw_run, "torchrl": torchrl_run, "project": project_run}
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in runs}
     with tqdm(total=args.repeats * len(runs), desc="predator-prey speed") as bar:
         for repeat in range(args.repeats):

@@ -42,7 +42,11 @@ from torchrl_hrl.envs.matrix_game import (
     matrix_payoff,
     penalty_payoff,
 )
-from torchrl_hrl.envs.pettingzoo_envs import make_pettingzoo_env, pettingzoo_env_names
+from torchrl_hrl.envs.pettingzoo_envs import (
+    DirectAgentsPettingZooWrapper,
+    make_pettingzoo_env,
+    pettingzoo_env_names,
+)
 from torchrl_hrl.envs.point_nav import U_MAZE, PointNavEnv, maze_walls
 from torchrl_hrl.envs.ship_steering import ShipSteeringEnv, ShipTask
 from torchrl_hrl.envs.stochastic_decision import StochasticDecisionEnv, optimal_expected_reward
@@ -81,6 +85,7 @@ __all__ = [
     "COOPERATIVE_TASKS",
     "CooperativeTask",
     "DelayedChoiceEnv",
+    "DirectAgentsPettingZooWrapper",
     "MATRIX_GAMES",
     "MatrixGameEnv",
     "PENALTY_KS",

@@ -21,7 +21,8 @@ from torchrl_hrl.envs.matrix_game import (
     matrix_payoff,
 )
 
-__all__ = ["make_pettingzoo_env", "pettingzoo_env_names", "wrap_parallel_env"]
+__all__ = ["DirectAgentsPettingZooWrapper", "make_pettingzoo_env", "pettingzoo_env_names",
+           "wrap_parallel_env"]
 
 #: The name of ``torchrl_hrl.envs.predator_prey``'s task.
 PREDATOR_PREY = "predator_prey"
@@ -138,13 +139,37 @@ def make_pettingzoo_env(
                              seed=seed, return_state=return_state)
 
 
+class DirectAgentsPettingZooWrapper(PettingZooWrapper):
+    """TorchRL's ``PettingZooWrapper``, reading the PettingZoo env's agent lists directly.
+
+    The wrapper reads ``self.agents`` on every step (and ``possible_agents`` / ``agent_selection``
+    elsewhere); it defines none of them, so ``EnvBase.__getattr__`` answers each read only after
+    listing the whole module's attributes twice (``dir``) and then forwards it to the wrapped
+    env. These properties forward at once: the same values, a tenth of the wrapper's per-step
+    cost less (``benchmarks/predator_prey_speed.py``).
+    """
+
+    @property
+    def agents(self) -> list[str]:
+        return self._env.agents
+
+    @property
+    def possible_agents(self) -> list[str]:
+        return self._env.possible_agents
+
+    @property
+    def agent_selection(self) -> str:
+        return self._env.agent_selection
+
+
 def wrap_parallel_env(parallel_env, *, categorical_actions: bool = False, seed: int | None = None,
                       return_state: bool = False) -> PettingZooWrapper:
-    """``PettingZooWrapper(parallel_env, ...)`` without its version warning.
+    """``PettingZooWrapper(parallel_env, ...)`` (as :class:`DirectAgentsPettingZooWrapper`)
+    without its version warning.
 
     TorchRL 0.14 warns on every PettingZoo but 1.24.3; this project pins and tests 1.27.
     """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-        return PettingZooWrapper(parallel_env, categorical_actions=categorical_actions, seed=seed,
-                                 return_state=return_state)
+        return DirectAgentsPettingZooWrapper(parallel_env, categorical_actions=categorical_actions,
+                                             seed=seed, return_state=return_state)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from torchrl.envs import PettingZooWrapper
@@ -9,10 +11,12 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_hrl.envs import (
     BatchedMatrixGameEnv,
+    DirectAgentsPettingZooWrapper,
     make_pettingzoo_env,
     penalty_payoff,
     pettingzoo_env_names,
 )
+from torchrl_hrl.envs.pettingzoo_envs import _parallel_env
 
 
 @pytest.mark.parametrize("categorical_actions", [False, True])
@@ -78,6 +82,25 @@ def test_predator_prey_builds_and_rolls_out():
     assert td.batch_size == (2,)
     assert all(td["next", group, "reward"].shape[:2] == (2, len(agents))
                for group, agents in env.group_map.items())
+
+
+@pytest.mark.parametrize(("name", "kwargs"), [("predator_prey", {}),
+                                            ("simple_spread_v4", dict(N=3, max_cycles=25))])
+def test_the_direct_agents_wrapper_rolls_out_as_torchrl_s_own(name, kwargs):
+    """Across an episode end and its reset: the same data as PettingZooWrapper's, the same agent
+    lists as the wrapped env's."""
+    ours = make_pettingzoo_env(name, seed=3, **kwargs)
+    assert isinstance(ours, DirectAgentsPettingZooWrapper)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+        plain = PettingZooWrapper(_parallel_env(name, kwargs), categorical_actions=False, seed=3)
+    assert ours.agents == ours._env.agents and ours.possible_agents == plain.possible_agents
+    steps = 70 if name == "predator_prey" else 30  # past the first episode's end
+    torch.manual_seed(0)
+    a = ours.rollout(steps, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = plain.rollout(steps, break_when_any_done=False)
+    assert (a == b).all()
 
 
 def test_the_names():
