@@ -79,8 +79,8 @@ class Config(RunConfig):
     """DDPG actors: weight of mean(logits ** 2) in the actor loss (MADDPG's code: 1e-3)."""
     buffer_size: int = 20_000
     """Replay capacity (transitions)."""
-    imitation_coef: float = 4.0
-    """IGASIL's lambda once ramped (4: chosen on held-out climbing-game seeds, docs/igasil.md)."""
+    imitation_coef: float = 8.0
+    """IGASIL's lambda once ramped (8: chosen on held-out seeds of both matrix games, docs/igasil.md)."""
     imitation_ramp_frames: int = 500
     """Frames over which lambda rises from 0."""
     curriculum_frames: int = 1_000
