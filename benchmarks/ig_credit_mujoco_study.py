@@ -26,19 +26,19 @@ import sys
 from pathlib import Path
 
 from study_util import (
+    ROOT,
     add_study_flags,
     check_study_flags,
+    import_recipe,
     mean_std,
     plot_mean_curves,
     run_missing,
     save_figure,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import ig_credit as recipe  # noqa: E402
+from torchrl_hrl.plotting import _pyplot
 
-from torchrl_hrl.plotting import _pyplot  # noqa: E402
+recipe = import_recipe("ig_credit")
 
 METHODS = ("ppo", "ig_credit")
 

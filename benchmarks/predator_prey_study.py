@@ -24,19 +24,19 @@ import sys
 from pathlib import Path
 
 from study_util import (
+    ROOT,
     add_study_flags,
     check_study_flags,
+    import_recipe,
     mean_std,
     plot_mean_curves,
     run_missing,
     save_figure,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
-import igasil_pettingzoo as recipe  # noqa: E402
+from torchrl_hrl.plotting import _pyplot
 
-from torchrl_hrl.plotting import _pyplot  # noqa: E402
+recipe = import_recipe("igasil_pettingzoo")
 
 #: The final evaluation's metrics the study reports, with their table headers.
 KEYS = {"eval/return": "mean episode return", "eval/share_11": "share of captures worth 11",

@@ -4,14 +4,25 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import os
 import shutil
 import statistics
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 from torchrl_hrl.plotting import LINE_STYLES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def import_recipe(name: str):
+    """``recipes/<name>.py`` as a module (recipes/ is not a package)."""
+    if str(ROOT / "recipes") not in sys.path:
+        sys.path.insert(0, str(ROOT / "recipes"))
+    return importlib.import_module(name)
 
 
 def run_commands(todo: list[tuple[Path, list[str]]], jobs: int) -> None:
