@@ -24,6 +24,11 @@ Rules:
   team payoff ``CLIMBING[prey of predator_0][prey of predator_1]``, the climbing game
   ``[[11, -30, 0], [-30, 7, 6], [0, 0, 5]]`` (rows and columns: prey a, b, c); both holds end and
   the held prey respawn at random free places. Every other step pays ``0``.
+* Optional distance shaping (``distance_shaping=w``, off by default), mpe2 ``simple_tag``'s
+  adversary shaping: every step both predators also get ``-w`` times the sum over predators of
+  the distance to the nearest prey (held ones included, so a free partner is drawn to a hold).
+  Random predators never make a joint capture in 40 episodes, so without it learners see no
+  reward at all; the capture payoff alone stays in the infos (``"capture_payoff"``).
 * A hold lasts ``hold_steps`` (8) steps, the grab's step included: if the partner has not joined
   by then, it ends with payoff ``0`` and the prey respawns.
 * Episodes last ``max_cycles`` (60) steps and are truncated, never terminated. Predators and
@@ -259,6 +264,11 @@ class PredatorPreyWorld(World):
 class Scenario(BaseScenario):
     """Builds the predator-prey world, resets it and reads rewards and observations off it."""
 
+    def __init__(self, distance_shaping: float = 0.0) -> None:
+        if distance_shaping < 0:
+            raise ValueError(f"distance_shaping must be >= 0, got {distance_shaping!r}")
+        self.distance_shaping = float(distance_shaping)
+
     def make_world(self, hold_steps: int = 8) -> PredatorPreyWorld:
         world = PredatorPreyWorld(hold_steps)
         world.agents = [Agent() for _ in range(NUM_PREDATORS)]
@@ -286,7 +296,11 @@ class Scenario(BaseScenario):
         world.reset_game(np_random)
 
     def reward(self, agent: Agent, world: PredatorPreyWorld) -> float:
-        return world.payoff
+        if not self.distance_shaping:
+            return world.payoff
+        gaps = world.prey_positions()[None] - world.predator_positions()[:, None]
+        nearest = np.linalg.norm(gaps, axis=-1).min(axis=1)  # per predator
+        return world.payoff - self.distance_shaping * float(nearest.sum())
 
     def observation(self, agent: Agent, world: PredatorPreyWorld) -> np.ndarray:
         k = world.agents.index(agent)
@@ -311,6 +325,8 @@ class raw_env(SimpleEnv, EzPickle):
     Keyword Args:
         max_cycles (int, optional): steps per episode. Defaults to ``60``.
         hold_steps (int, optional): steps a lone hold lasts. Defaults to ``8``.
+        distance_shaping (float, optional): weight of the shared distance penalty (mpe2
+            ``simple_tag``'s shaping uses ``0.1``). Defaults to ``0.0`` (capture payoffs only).
         continuous_actions (bool, optional): mpe2's continuous movement instead of the 5-way
             discrete one. Defaults to ``False``.
         render_mode (str, optional): ``None``, ``"human"`` or ``"rgb_array"``.
@@ -334,6 +350,7 @@ class raw_env(SimpleEnv, EzPickle):
         continuous_actions: bool = False,
         render_mode: str | None = None,
         dynamic_rescaling: bool = True,
+        distance_shaping: float = 0.0,
     ) -> None:
         check_positive_int(max_cycles, "max_cycles")
         check_positive_int(hold_steps, "hold_steps")
@@ -352,8 +369,9 @@ class raw_env(SimpleEnv, EzPickle):
             continuous_actions=continuous_actions,
             render_mode=render_mode,
             dynamic_rescaling=dynamic_rescaling,
+            distance_shaping=distance_shaping,
         )
-        scenario = Scenario()
+        scenario = Scenario(distance_shaping)
         SimpleEnv.__init__(
             self,
             scenario=scenario,

@@ -95,6 +95,9 @@ class Config(RunConfig):
     """Clip r_imit to [-c, c] before lambda (0: no clipping)."""
     eval_episodes: int = 5
     """Greedy evaluation episodes (predator-prey)."""
+    distance_shaping: float = 0.0
+    """Predator-prey: weight of the shared nearest-prey distance penalty (mpe2 simple_tag's 0.1;
+    the predator-prey default, since random predators never capture together)."""
 
 
 PRESETS = {
@@ -108,7 +111,7 @@ PRESETS = {
 PREDATOR_PREY = dict(episode_length=60, total_frames=300_000, eval_every=15_000, checkpoint_every=15_000,
                      frames_per_batch=100, updates_per_batch=1, warmup_frames=6_000,
                      batch_size=1024, buffer_size=1_000_000, imitation_ramp_frames=50_000,
-                     curriculum_frames=150_000, imitation_coef=1.0)
+                     curriculum_frames=150_000, imitation_coef=1.0, distance_shaping=0.1)
 
 
 def parse_config(argv: list[str]) -> Config:
@@ -137,7 +140,8 @@ def make_env(cfg: Config) -> EnvBase:
         kwargs["episode_length"] = cfg.episode_length
         batched = cfg.num_envs if cfg.backend == "torch" else None
         return make_pettingzoo_env(cfg.env, batched=batched, seed=cfg.seed, **kwargs)
-    return make_pettingzoo_env(cfg.env, seed=cfg.seed, max_cycles=cfg.episode_length)
+    return make_pettingzoo_env(cfg.env, seed=cfg.seed, max_cycles=cfg.episode_length,
+                               distance_shaping=cfg.distance_shaping)
 
 
 def the_group(env: EnvBase) -> str:
@@ -199,15 +203,16 @@ def evaluate_matrix(agent, cfg: Config, group: str, n_agents: int, obs_dim: int
 
 @torch.no_grad()
 def evaluate_episodes(agent, cfg: Config, group: str) -> dict[str, float]:
-    """Greedy episodes on a fresh env: an agent's mean return, joint captures per episode and the
-    share of them worth 11 (the env's capture table, ``info/captures``, at each episode's end)."""
+    """Greedy episodes on a fresh env: the mean capture return (the payoffs alone, without the
+    distance shaping), joint captures per episode and the share of them worth 11 (the env's
+    capture table, ``info/captures``, at each episode's end)."""
     env = make_env(cfg)
     env.set_seed(cfg.seed + 10_000)
     returns, tables = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(cfg.eval_episodes):
             rollout = env.rollout(10_000, agent.policy, break_when_any_done=True)
-            returns.append(rollout.get(("next", group, "reward"))[:, 0].sum().item())
+            returns.append(rollout.get(("next", group, "info", "capture_payoff"))[:, 0].sum().item())
             tables.append(rollout.get(("next", group, "info", "captures"))[-1, 0])
     env.close()
     table = torch.stack(tables).sum(0)

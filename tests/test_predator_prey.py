@@ -197,6 +197,37 @@ def test_chasing_the_slow_prey_together_pays():  # so the property above is not 
         assert joint >= 1 and captures.sum() == joint
 
 
+@pytest.mark.parametrize("weight", [0.1, 0.5])
+def test_distance_shaping_subtracts_the_summed_nearest_prey_distances(weight):
+    far = np.array([[-0.9, -0.9], [0.9, 0.9]])
+    par, world = staged(far, distance_shaping=weight)
+    par.step(NOOP)  # prey rest: no predator within the flee radius, nothing moves
+    place(world, far)
+    _, rewards, _, _, infos = par.step(NOOP)
+    nearest = np.linalg.norm(PREY_AT[None] - far[:, None], axis=-1).min(axis=1)
+    expected = -weight * nearest.sum()
+    assert rewards["predator_0"] == pytest.approx(expected)
+    assert rewards["predator_1"] == pytest.approx(expected)
+    assert infos["predator_0"]["capture_payoff"] == 0.0  # the payoff stays unshaped
+
+
+def test_distance_shaping_keeps_the_capture_payoff():
+    par, _ = staged([PREY_AT[A], PREY_AT[A]], distance_shaping=0.1)
+    _, rewards, _, _, infos = par.step(NOOP)
+    assert infos["predator_0"]["capture_payoff"] == 11.0
+    assert 11.0 - 0.1 * 2 * 2.0 * np.sqrt(2) <= rewards["predator_0"] <= 11.0
+
+
+def test_random_predators_never_capture_together():  # why the recipe shapes the reward
+    rng = np.random.default_rng(0)
+    par = parallel_env()
+    for seed in range(10):
+        par.reset(seed=seed)
+        while par.agents:
+            par.step({name: int(rng.integers(5)) for name in par.agents})
+        assert par.unwrapped.captures.sum() == 0
+
+
 def test_a_lone_chaser_catches_the_slow_prey_more_often_than_the_fast_one():
     def grabbed(seed, target):
         par = parallel_env()
@@ -274,6 +305,7 @@ def test_rgb_render():
         ({"hold_steps": 0}, "hold_steps"),
         ({"hold_steps": 2.5}, "hold_steps"),
         ({"render_mode": "video"}, "render_mode"),
+        ({"distance_shaping": -0.1}, "distance_shaping"),
     ],
 )
 def test_bad_arguments_are_refused(kwargs, message):

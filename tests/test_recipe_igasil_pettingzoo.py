@@ -37,6 +37,9 @@ def test_predator_prey_runs_whole_episodes(tmp_path, method):
          "--out", str(tmp_path / method)]))
     assert summary["frames"] == 240
     assert 0.0 <= summary["eval/share_11"] <= 1.0
+    # trained on the shaped reward, evaluated on the capture payoffs alone (integers)
+    assert recipe.parse_config(["--env", "predator_prey"]).distance_shaping == 0.1
+    assert float(summary["eval/return"]).is_integer()
 
 
 def test_pettingzoo_backend_matches_the_torch_twin_config(tmp_path):
