@@ -44,3 +44,16 @@ def test_timed_calls_counts_each_call_and_restores_the_method():
         assert [box.get(i) for i in range(3)] == [1, 2, 3]
     assert totals["get"][1] == 3 and totals["get"][0] >= 0.0
     assert "get" not in vars(box) and box.get(1) == 2
+
+
+overhead = load_benchmark("hiro_collector_overhead")
+
+
+def test_hiro_collector_overhead_reports_the_three_ways_and_a_profile(capsys):
+    out = overhead.main(["--frames", "100", "--profile", "5"])
+    assert set(out) == {"manual_ms", "collector_ms", "collector_extend_ms"}
+    assert all(v > 0 for v in out.values())
+    printed = capsys.readouterr().out
+    assert "collector + HIRO.extend" in printed and "most own time" in printed
+    with pytest.raises(SystemExit):
+        overhead.main(["--frames", "0"])
