@@ -38,7 +38,8 @@ def test_predator_prey_runs_whole_episodes(tmp_path, method):
     assert summary["frames"] == 240
     assert 0.0 <= summary["eval/share_11"] <= 1.0
     # trained on the shaped reward, evaluated on the capture payoffs alone (integers)
-    assert recipe.parse_config(["--env", "predator_prey"]).distance_shaping == 0.1
+    cfg = recipe.parse_config(["--env", "predator_prey"])
+    assert (cfg.distance_shaping, cfg.updates_per_batch, cfg.lr) == (0.1, 10, 1e-3)
     assert float(summary["eval/return"]).is_integer()
 
 
