@@ -37,3 +37,18 @@ def test_bad_flags_are_refused_before_anything_runs(tmp_path, argv):
     with pytest.raises(SystemExit, match="error"):
         study.main([*argv, "--out", str(tmp_path / "study")])
     assert not (tmp_path / "study").exists()
+
+
+greedy = load_benchmark("predator_prey_greedy")
+
+
+def test_greedy_stats_of_a_smoke_run_count_every_move(tmp_path):
+    recipe = study.recipe
+    run = tmp_path / "run"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--method",
+                                     "iddpg", "--out", str(run)]))
+    out = greedy.main([str(run), "--episodes", "2"])[str(run)]
+    assert sum(out["moves"].values()) == 2 * 60 * 2  # two predators, 60 steps, 2 episodes
+    assert out["shaped_reward_per_step"] <= 11.0 and out["captures_per_episode"] >= 0.0
+    with pytest.raises(SystemExit):
+        greedy.main([str(tmp_path / "nowhere")])
