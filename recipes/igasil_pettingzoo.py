@@ -98,6 +98,10 @@ class Config(RunConfig):
     distance_shaping: float = 0.0
     """Predator-prey: weight of the shared nearest-prey distance penalty (mpe2 simple_tag's 0.1;
     the predator-prey default, since random predators never capture together)."""
+    rank_by: Literal["reward", "capture_payoff"] = "reward"
+    """IGASIL's good-trajectory ranking: the (shaped) reward the agents learn from, or, on
+    predator-prey, the capture payoffs alone (ties, as between episodes without a capture, then
+    go to the newer episode)."""
 
 
 PRESETS = {
@@ -130,6 +134,8 @@ def parse_config(argv: list[str]) -> Config:
                  "eval_episodes", "batch_size", "buffer_size"):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.rank_by == "capture_payoff" and cfg.env != "predator_prey":
+        raise SystemExit(f"error: --rank-by capture_payoff is predator-prey's, not {cfg.env}'s")
     if cfg.env in MATRIX and cfg.backend == "torch" and cfg.frames_per_batch % cfg.num_envs:
         raise SystemExit(f"error: --frames-per-batch must be a multiple of --num-envs "
                          f"({cfg.num_envs}), got {cfg.frames_per_batch}")
@@ -171,7 +177,9 @@ def make_agent(cfg: Config, env: EnvBase, device):
         imitation_coef=cfg.imitation_coef, imitation_ramp_frames=cfg.imitation_ramp_frames,
         curriculum_frames=cfg.curriculum_frames, priority_decay=cfg.priority_decay,
         subtrajectory_length=cfg.subtrajectory_length or None, reward_form=cfg.reward_form,
-        clip=(-cfg.imitation_clip, cfg.imitation_clip) if cfg.imitation_clip > 0 else None)
+        clip=(-cfg.imitation_clip, cfg.imitation_clip) if cfg.imitation_clip > 0 else None,
+        **({"rank_key": (group, "info", "capture_payoff"), "ties": "newer"}
+           if cfg.rank_by == "capture_payoff" else {}))
     return make_igasil(ddpg, max_episode_length=cfg.episode_length, settings=settings)
 
 

@@ -70,6 +70,7 @@ def test_resume_continues_without_duplicated_rows(tmp_path):
     (["--num-envs", "0"], "--num-envs must be >= 1"),
     (["--frames-per-batch", "12"], "multiple of --num-envs"),
     (["--updates-per-batch", "0"], "--updates-per-batch must be >= 1"),
+    (["--rank-by", "capture_payoff"], "predator-prey's, not climbing's"),
 ])
 def test_bad_arguments_exit_with_one_line(tmp_path, args, message):
     with pytest.raises(SystemExit, match=message):
@@ -83,3 +84,19 @@ def test_igasil_options_run_episodes_of_several_steps(tmp_path):
     assert summary["frames"] == 320
     last = rows(tmp_path / "opts" / "metrics.csv")[-1]
     assert float(last["train/good_return"]) <= 4 * 11.0 / 2 + 1e-6  # pieces of 2 steps, at most 11 each
+
+
+def test_predator_prey_can_rank_good_episodes_by_capture_payoffs(tmp_path):
+    """--rank-by capture_payoff: the good-trajectory buffers rank by the payoffs alone (0 unless
+    a joint capture paid), ties to the newer episode, while the agents learn the shaped reward."""
+    cfg = recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--rank-by",
+                               "capture_payoff", "--out", str(tmp_path / "rank")])
+    env = recipe.make_env(cfg)
+    agent = recipe.make_agent(cfg, env, "cpu")
+    assert agent.settings.rank_key == ("predator", "info", "capture_payoff")
+    assert {b.ties for b in agent.buffers} == {"newer"}
+    summary = recipe.main(cfg)
+    last = rows(tmp_path / "rank" / "metrics.csv")[-1]
+    assert float(last["train/good_return"]) == 0.0  # no capture in 240 smoke frames, shaping unseen
+    assert float(last["train/env_reward"]) < 0.0  # while the agents learn the shaped reward
+    assert summary["frames"] == 240

@@ -9,7 +9,8 @@ that stale "good" episodes age out. A discriminator per agent is trained off-pol
 agent's good-trajectory pairs ``(o_i, a_i)`` from pairs of its replay buffer (not fresh rollouts),
 with label smoothing; each good pair is weighted by ``beta ** (steps to its episode's end)`` with
 ``beta`` ramped from 0.8 to 1 over training (sub-curriculum experience replay: the steps that lead
-straight to a good outcome are imitated first). The agent's DDPG then trains on
+straight to a good outcome are imitated first). The episodes can be ranked by another per-agent
+entry than the reward the agents learn from (``rank_key``: a task's payoff, the reward being shaped). The agent's DDPG then trains on
 ``r' = r + lambda r_imit``, ``r_imit = log D - log(1 - D)``, with ``lambda`` ramped up from 0.
 Everything is batched over agents: the discriminators, like the actors and critics, are one
 :class:`~torchrl.modules.MultiAgentMLP` of stacked per-agent networks.
@@ -23,9 +24,10 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 
 from torchrl_hrl._state import PartsState
-from torchrl_hrl.data.trajectory_buffer import TopKTrajectoryBuffer
+from torchrl_hrl.data.trajectory_buffer import TIES, TopKTrajectoryBuffer
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.multiagent_ddpg import MultiAgentDDPG, group_keys
 from torchrl_hrl.transforms.discriminator_reward import REWARD_FORMS, DiscriminatorReward
@@ -62,6 +64,11 @@ class SelfImitationSettings:
         reward_form (str): one of ``REWARD_FORMS``; ``"logit"`` is ``log D - log(1 - D)``,
             ``"neg_log_one_minus_expert_prob"`` with ``clip`` the survival-bonus form.
         clip (tuple of float or None): bounds on ``r_imit`` before ``lambda``.
+        rank_key (NestedKey or None): the per-agent entry under ``"next"`` whose sum over an
+            episode ranks the good-trajectory buffers (e.g. a task payoff in the infos while the
+            agents learn from a shaped reward); ``None``: the group's reward.
+        ties (str): which episode keeps a place in a good-trajectory buffer when returns tie,
+            ``"older"`` or ``"newer"`` (see :class:`TopKTrajectoryBuffer`).
     """
 
     capacity: int = 32
@@ -77,6 +84,8 @@ class SelfImitationSettings:
     imitation_ramp_frames: int = 100_000
     reward_form: str = "logit"
     clip: tuple[float, float] | None = None
+    rank_key: NestedKey | None = None
+    ties: str = "older"
 
     def __post_init__(self):
         for name in ("capacity", "discriminator_batch_size"):
@@ -100,6 +109,8 @@ class SelfImitationSettings:
             raise ValueError(f"imitation_coef must be >= 0, got {self.imitation_coef!r}")
         if self.reward_form not in REWARD_FORMS:
             raise ValueError(f"reward_form must be one of {REWARD_FORMS}, got {self.reward_form!r}")
+        if self.ties not in TIES:
+            raise ValueError(f"ties must be one of {TIES}, got {self.ties!r}")
 
 
 @dataclass(eq=False)
@@ -297,8 +308,10 @@ def make_igasil(
     buffers = [
         TopKTrajectoryBuffer(
             settings.capacity, max_episode_length, keys=[keys["observation"], keys["action"]],
-            reward_key=keys["reward"], agent_index=i, return_decay=1.0 - settings.priority_decay,
-            subtrajectory_length=settings.subtrajectory_length, generator=generator,
+            reward_key=keys["reward"] if settings.rank_key is None else settings.rank_key,
+            agent_index=i, return_decay=1.0 - settings.priority_decay,
+            subtrajectory_length=settings.subtrajectory_length, ties=settings.ties,
+            generator=generator,
         )
         for i in range(n_agents)
     ]
