@@ -10,6 +10,11 @@ predator-prey defaults, ``--total-frames F``, then ``--extra`` flags) in ``<out>
 ``--jobs`` at a time in their own processes. Resumable: a run whose summary.json exists is not run
 again, and a cut run (a checkpoint without a summary) continues with ``--resume``.
 
+The final evaluation is a fresh one of each run's saved policy (``recipes/evaluate.py RUN
+--episodes N``, ``--final-episodes`` 100 by default, kept in the run's evaluation.json): the
+recipe's own 5 evaluation episodes tell a capture in one of five episodes (0.2) from none, too
+coarse to rank methods whose predators capture in 0-20 % of their episodes.
+
 Prints and writes ``<out>/results.md`` (mean ± std over seeds of the final greedy evaluation:
 the predators' mean episode return, the share of joint captures worth 11, captures per episode),
 ``<out>/results.json`` (every run's finals, frames and wall seconds) and ``<out>/curves.png``
@@ -37,6 +42,7 @@ from study_util import (
 from torchrl_hrl.plotting import _pyplot
 
 recipe = import_recipe("igasil_pettingzoo")
+evaluator = import_recipe("evaluate")
 
 #: The final evaluation's metrics the study reports, with their table headers.
 KEYS = {"eval/return": "mean episode return", "eval/share_11": "share of captures worth 11",
@@ -52,6 +58,16 @@ def command(folder: Path, method: str, seed: int, frames: int, extra: list[str])
     return [sys.executable, str(ROOT / "recipes" / "igasil_pettingzoo.py"), "--env",
             "predator_prey", "--method", method, "--seed", str(seed), "--out", str(folder),
             *extra, "--total-frames", str(frames), *resume]
+
+
+def final_evaluation(folder: Path, episodes: int) -> dict:
+    """``episodes`` greedy episodes of the run's saved policy, computed once (evaluation.json)."""
+    saved = folder / "evaluation.json"
+    if saved.exists():
+        done = json.loads(saved.read_text())
+        if done.get("episodes") == episodes:
+            return done
+    return evaluator.main([str(folder), "--episodes", str(episodes)])
 
 
 def table(results: list[dict], methods: list[str]) -> str:
@@ -76,6 +92,8 @@ def plot(path: Path, runs: dict[str, list[Path]]) -> None:
 def main(argv: list[str]) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--methods", nargs="+", default=["igasil", "iddpg"])
+    p.add_argument("--final-episodes", type=int, default=100,
+                   help="greedy episodes of each run's final evaluation (default 100)")
     add_study_flags(p, seeds=3, frames=300_000, out="runs/predator_prey_study",
                     extra_example="--imitation-coef 2")
     args = p.parse_args(argv)
@@ -83,6 +101,8 @@ def main(argv: list[str]) -> dict:
     if bad:
         raise SystemExit(f"error: unknown methods {bad} (methods {recipe.METHODS})")
     check_study_flags(args)
+    if args.final_episodes < 1:
+        raise SystemExit(f"error: --final-episodes must be >= 1, got {args.final_episodes}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # Seed-major: a study cut short still compares the methods on the seeds it finished.
@@ -91,14 +111,18 @@ def main(argv: list[str]) -> dict:
                                                   args.extra)) for m, s in runs], args.jobs)
     results = []
     for method, seed in runs:
-        summary = json.loads((run_folder(out, method, seed) / "summary.json").read_text())
-        results.append({"method": method, "seed": seed, **{key: summary[key] for key in KEYS},
+        folder = run_folder(out, method, seed)
+        summary = json.loads((folder / "summary.json").read_text())
+        final = final_evaluation(folder, args.final_episodes)
+        results.append({"method": method, "seed": seed, **{key: final[key] for key in KEYS},
                         "frames": summary["frames"], "wall_seconds": summary["wall_seconds"]})
     text = table(results, args.methods)
-    head = f"final greedy evaluation at {args.frames} frames, mean ± std over {args.seeds} seeds"
+    head = (f"final greedy evaluation ({args.final_episodes} episodes a run) at {args.frames} "
+            f"frames, mean ± std over {args.seeds} seeds")
     print(f"{head}:\n{text}")
     (out / "results.md").write_text(f"{head}\n\n{text}\n")
-    report = {"runs": results, "frames": args.frames, "seeds": args.seeds, "extra": args.extra}
+    report = {"runs": results, "frames": args.frames, "seeds": args.seeds, "extra": args.extra,
+              "final_episodes": args.final_episodes}
     (out / "results.json").write_text(json.dumps(report, indent=1))
     plot(out / "curves.png", {m: [run_folder(out, m, s) for s in range(args.seeds)]
                               for m in args.methods})

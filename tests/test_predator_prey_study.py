@@ -15,24 +15,29 @@ def test_the_study_runs_every_method_and_seed_and_reports_them(tmp_path):
     cut = out / "iddpg" / "seed0"  # a run cut before its first checkpoint: it starts over
     cut.mkdir(parents=True)
     (cut / "metrics.csv").write_text("frames\n60\n")
-    argv = ["--seeds", "1", "--frames", "240", "--out", str(out), "--extra", "--preset", "smoke"]
+    argv = ["--seeds", "1", "--frames", "240", "--out", str(out), "--final-episodes", "3",
+            "--extra", "--preset", "smoke"]
     report = study.main(argv)
     assert [(r["method"], r["seed"], r["frames"]) for r in report["runs"]] == [
         ("igasil", 0, 240), ("iddpg", 0, 240)]
     for run in report["runs"]:
         assert 0.0 <= run["eval/share_11"] <= 1.0 and run["eval/captures"] >= 0.0
+        # the finals are a fresh evaluation of the saved policy, of --final-episodes episodes
+        final = json.loads((out / run["method"] / "seed0" / "evaluation.json").read_text())
+        assert final["episodes"] == 3 and final["eval/return"] == run["eval/return"]
     assert json.loads((out / "results.json").read_text())["runs"] == report["runs"]
     table = (out / "results.md").read_text().splitlines()
     assert table[2].startswith("| method | seeds |") and len(table) == 6
     assert (out / "curves.png").stat().st_size > 0
-    # A finished study runs nothing again: the same finals come back from the summaries.
-    summary = out / "igasil" / "seed0" / "summary.json"
-    stamp = summary.stat().st_mtime_ns
+    # A finished study runs nothing again: the same finals come back, nothing re-evaluated.
+    summary, final = out / "igasil" / "seed0" / "summary.json", out / "igasil" / "seed0" / "evaluation.json"
+    stamps = summary.stat().st_mtime_ns, final.stat().st_mtime_ns
     assert study.main(argv)["runs"] == report["runs"]
-    assert summary.stat().st_mtime_ns == stamp
+    assert (summary.stat().st_mtime_ns, final.stat().st_mtime_ns) == stamps
 
 
-@pytest.mark.parametrize("argv", [["--methods", "qmix"], ["--seeds", "0"], ["--frames", "0"]])
+@pytest.mark.parametrize("argv", [["--methods", "qmix"], ["--seeds", "0"], ["--frames", "0"],
+                                  ["--final-episodes", "0"]])
 def test_bad_flags_are_refused_before_anything_runs(tmp_path, argv):
     with pytest.raises(SystemExit, match="error"):
         study.main([*argv, "--out", str(tmp_path / "study")])
