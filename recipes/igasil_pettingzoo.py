@@ -100,8 +100,8 @@ class Config(RunConfig):
     the predator-prey default, since random predators never capture together)."""
     rank_by: Literal["reward", "capture_payoff"] = "reward"
     """IGASIL's good-trajectory ranking: the (shaped) reward the agents learn from, or, on
-    predator-prey, the capture payoffs alone (ties, as between episodes without a capture, then
-    go to the newer episode)."""
+    predator-prey, the capture payoffs alone (then only episodes whose payoffs sum above 0 are
+    kept, and IGASIL is plain DDPG until the predators have made such a capture)."""
 
 
 PRESETS = {
@@ -178,7 +178,7 @@ def make_agent(cfg: Config, env: EnvBase, device):
         curriculum_frames=cfg.curriculum_frames, priority_decay=cfg.priority_decay,
         subtrajectory_length=cfg.subtrajectory_length or None, reward_form=cfg.reward_form,
         clip=(-cfg.imitation_clip, cfg.imitation_clip) if cfg.imitation_clip > 0 else None,
-        **({"rank_key": (group, "info", "capture_payoff"), "ties": "newer"}
+        **({"rank_key": (group, "info", "capture_payoff"), "min_return": 0.0}
            if cfg.rank_by == "capture_payoff" else {}))
     return make_igasil(ddpg, max_episode_length=cfg.episode_length, settings=settings)
 

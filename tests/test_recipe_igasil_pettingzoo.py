@@ -87,16 +87,16 @@ def test_igasil_options_run_episodes_of_several_steps(tmp_path):
 
 
 def test_predator_prey_can_rank_good_episodes_by_capture_payoffs(tmp_path):
-    """--rank-by capture_payoff: the good-trajectory buffers rank by the payoffs alone (0 unless
-    a joint capture paid), ties to the newer episode, while the agents learn the shaped reward."""
+    """--rank-by capture_payoff: the good-trajectory buffers rank by the payoffs alone and keep
+    only episodes that earned a capture; until then IGASIL is DDPG on the shaped reward."""
     cfg = recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--rank-by",
                                "capture_payoff", "--out", str(tmp_path / "rank")])
     env = recipe.make_env(cfg)
     agent = recipe.make_agent(cfg, env, "cpu")
     assert agent.settings.rank_key == ("predator", "info", "capture_payoff")
-    assert {b.ties for b in agent.buffers} == {"newer"}
+    assert {b.min_return for b in agent.buffers} == {0.0}
     summary = recipe.main(cfg)
     last = rows(tmp_path / "rank" / "metrics.csv")[-1]
-    assert float(last["train/good_return"]) == 0.0  # no capture in 240 smoke frames, shaping unseen
-    assert float(last["train/env_reward"]) < 0.0  # while the agents learn the shaped reward
+    # random predators capture nothing in 240 frames: no good episode, no discriminator step
+    assert last["train/loss_actor"] and not last.get("train/loss_discriminator")
     assert summary["frames"] == 240

@@ -128,26 +128,18 @@ def test_state_dict_round_trip():
     assert other.returns() == [7.0, 3.0]
 
 
-@pytest.mark.parametrize("ties, kept", [("older", [0.0, 1.0]), ("newer", [3.0, 4.0])])
-def test_ties_keep_the_older_or_the_newer_episodes(ties, kept):
-    """Five episodes that all earned 0: the first two stay, or the last two (and a better one
-    still beats them all, whatever the rule)."""
-    buf = TopKTrajectoryBuffer(2, max_episode_length=2, ties=ties)
-    for i in range(5):
-        buf.extend(episodes_frames([0.0], [2], first_id=i))
-    assert sorted(buf.episodes()["steps", "observation"][:, 0, 0].tolist()) == kept
-    buf.extend(episodes_frames([1e-6], [1], first_id=9))  # better by less than any float32 step at 1
-    assert 9.0 in buf.episodes()["steps", "observation"][:, 0, 0].tolist()
-
-
-def test_newer_ties_survive_decay_and_a_checkpoint():
-    buf = TopKTrajectoryBuffer(2, max_episode_length=2, ties="newer", return_decay=0.9)
-    buf.extend(episodes_frames([0.0, 0.0, 0.0], [2, 2, 2]))
-    buf.decay_returns(3)
-    other = TopKTrajectoryBuffer(2, max_episode_length=2, ties="newer", return_decay=0.9)
+def test_min_return_keeps_only_episodes_that_earned_more():
+    """A sparse reward: the episodes that earned 0 never enter; the first that earned something
+    does, and a later better one beats it."""
+    buf = TopKTrajectoryBuffer(2, max_episode_length=2, min_return=0.0)
+    buf.extend(episodes_frames([0.0, 0.0, -3.0], [2, 2, 2]))
+    assert len(buf) == 0 and buf.episodes_seen == 3
+    buf.extend(episodes_frames([0.0, 5.0, 0.0, 11.0, 7.0], [2, 1, 2, 1, 1], first_id=3))
+    assert buf.returns() == [11.0, 7.0]
+    other = TopKTrajectoryBuffer(2, max_episode_length=2, min_return=0.0)
     other.load_state_dict(buf.state_dict())
-    other.extend(episodes_frames([0.0], [2], first_id=7))  # newest of all: displaces episode 1
-    assert sorted(other.episodes()["steps", "observation"][:, 0, 0].tolist()) == [2.0, 7.0]
+    other.extend(episodes_frames([0.0, 9.0], [1, 1], first_id=8))
+    assert other.returns() == [11.0, 9.0]
 
 
 def test_per_agent_rank_entry_without_the_unit_dim():
@@ -169,8 +161,8 @@ def test_bad_arguments_fail_clearly():
         TopKTrajectoryBuffer(2, 10, return_decay=0.0)
     with pytest.raises(TypeError, match="keys"):
         TopKTrajectoryBuffer(2, 10, keys=[3])
-    with pytest.raises(ValueError, match="ties"):
-        TopKTrajectoryBuffer(2, 10, ties="oldest")
+    with pytest.raises(ValueError, match="min_return"):
+        TopKTrajectoryBuffer(2, 10, min_return=float("nan"))
     buf = TopKTrajectoryBuffer(2, max_episode_length=2)
     with pytest.raises(ValueError, match="max_episode_length"):
         buf.extend(episodes_frames([1.0], [3]))

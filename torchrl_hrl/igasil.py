@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_hrl._state import PartsState
-from torchrl_hrl.data.trajectory_buffer import TIES, TopKTrajectoryBuffer
+from torchrl_hrl.data.trajectory_buffer import TopKTrajectoryBuffer
 from torchrl_hrl.modules.discriminator import Discriminator
 from torchrl_hrl.multiagent_ddpg import MultiAgentDDPG, group_keys
 from torchrl_hrl.transforms.discriminator_reward import REWARD_FORMS, DiscriminatorReward
@@ -67,8 +67,9 @@ class SelfImitationSettings:
         rank_key (NestedKey or None): the per-agent entry under ``"next"`` whose sum over an
             episode ranks the good-trajectory buffers (e.g. a task payoff in the infos while the
             agents learn from a shaped reward); ``None``: the group's reward.
-        ties (str): which episode keeps a place in a good-trajectory buffer when returns tie,
-            ``"older"`` or ``"newer"`` (see :class:`TopKTrajectoryBuffer`).
+        min_return (float or None): only episodes whose ranking return exceeds it enter a
+            good-trajectory buffer (e.g. 0 with a sparse payoff: IGASIL then imitates only
+            episodes that earned something, and is plain DDPG until one did); ``None``: any.
     """
 
     capacity: int = 32
@@ -85,7 +86,7 @@ class SelfImitationSettings:
     reward_form: str = "logit"
     clip: tuple[float, float] | None = None
     rank_key: NestedKey | None = None
-    ties: str = "older"
+    min_return: float | None = None
 
     def __post_init__(self):
         for name in ("capacity", "discriminator_batch_size"):
@@ -109,8 +110,6 @@ class SelfImitationSettings:
             raise ValueError(f"imitation_coef must be >= 0, got {self.imitation_coef!r}")
         if self.reward_form not in REWARD_FORMS:
             raise ValueError(f"reward_form must be one of {REWARD_FORMS}, got {self.reward_form!r}")
-        if self.ties not in TIES:
-            raise ValueError(f"ties must be one of {TIES}, got {self.ties!r}")
 
 
 @dataclass(eq=False)
@@ -310,7 +309,7 @@ def make_igasil(
             settings.capacity, max_episode_length, keys=[keys["observation"], keys["action"]],
             reward_key=keys["reward"] if settings.rank_key is None else settings.rank_key,
             agent_index=i, return_decay=1.0 - settings.priority_decay,
-            subtrajectory_length=settings.subtrajectory_length, ties=settings.ties,
+            subtrajectory_length=settings.subtrajectory_length, min_return=settings.min_return,
             generator=generator,
         )
         for i in range(n_agents)

@@ -18,9 +18,6 @@ from torchrl_hrl._checks import check_key, check_positive_int
 
 __all__ = ["TopKTrajectoryBuffer"]
 
-TIES = ("older", "newer")
-NEWER_TIE_STEP = 1e-9
-
 
 class TopKTrajectoryBuffer:
     """Keeps the ``capacity`` best complete episodes by return; samples pairs from them.
@@ -28,8 +25,8 @@ class TopKTrajectoryBuffer:
     Built on TorchRL: a :class:`~torchrl.data.LazyTensorStorage` of ``capacity`` episodes, each
     padded to ``max_episode_length`` steps with a validity ``mask``, written through a
     :class:`~torchrl.data.TensorDictMaxValueWriter` ranked by the episode return, so that an
-    episode enters only if it beats the worst one kept (ties keep the older one, unless
-    ``ties="newer"``).
+    episode enters only if it beats the worst one kept (ties keep the older one), and, with
+    ``min_return``, only if its return exceeds that.
 
     :meth:`extend` takes collector output, ``[T]`` or ``[N, T]`` (time last), cuts it into
     episodes at ``("next", done_key)`` and keeps the unfinished tail of each of the ``N`` rows until
@@ -65,12 +62,10 @@ class TopKTrajectoryBuffer:
             at most this many steps (the last piece may be shorter) that compete for a place
             each, ranked by their own partial return: IGASIL's sub-trajectory buffer, which keeps
             the good parts of episodes whose total is poor. Defaults to ``None`` (whole episodes).
-        ties (str, optional): which episode keeps a place when returns tie: ``"older"`` (the
-            writer's rule) or ``"newer"``, for returns that are mostly equal (a sparse reward: the
-            episodes that earned nothing all tie at 0), so that the kept ones stay recent rather
-            than the first ``capacity`` ever seen. ``"newer"`` ranks by ``return + n * 1e-9``,
-            ``n`` the episode's arrival number, so returns closer than that also go to the newer
-            one. Defaults to ``"older"``.
+        min_return (float, optional): episodes whose return is not above it are never kept,
+            for a sparse reward whose episodes mostly earn nothing: the buffer then holds only
+            episodes that earned something, rather than the first ``capacity`` that earned 0
+            (which would tie with every later 0 and stay). Defaults to ``None`` (any return).
         generator (torch.Generator, optional): for :meth:`sample`; the global RNG by default.
         device (torch.device, optional): where the kept episodes are stored. Defaults to the CPU.
 
@@ -112,7 +107,7 @@ class TopKTrajectoryBuffer:
         done_key: NestedKey = "done",
         return_decay: float = 1.0,
         subtrajectory_length: int | None = None,
-        ties: str = "older",
+        min_return: float | None = None,
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
     ):
@@ -138,14 +133,15 @@ class TopKTrajectoryBuffer:
         if subtrajectory_length is not None:
             check_positive_int(subtrajectory_length, "subtrajectory_length")
         self.subtrajectory_length = subtrajectory_length
-        if ties not in TIES:
-            raise ValueError(f"ties must be one of {TIES}, got {ties!r}")
-        self.ties = ties
+        if min_return is not None and (isinstance(min_return, bool) or not isinstance(
+                min_return, (int, float)) or not math.isfinite(min_return)):
+            raise ValueError(f"min_return must be a finite number or None, got {min_return!r}")
+        self.min_return = min_return
         self.generator = generator
         self.device = torch.device("cpu") if device is None else torch.device(device)
         self._rb = TensorDictReplayBuffer(
             storage=LazyTensorStorage(self.capacity, device=self.device),
-            writer=TensorDictMaxValueWriter(rank_key="rank"),
+            writer=TensorDictMaxValueWriter(rank_key="episode_return"),
         )
         self._pending: dict[int, TensorDictBase] = {}
         self.episodes_seen = 0
@@ -184,7 +180,7 @@ class TopKTrajectoryBuffer:
         if too_long:
             raise ValueError(f"an episode of {max(too_long)} steps exceeds max_episode_length={L}")
         padded = []
-        for order, ep in enumerate(episodes, self.episodes_seen):
+        for ep in episodes:
             n = ep.shape[0]
             ret = self._episode_return(ep.get(self.reward_key))
             steps = ep.select(*self.keys)
@@ -192,19 +188,12 @@ class TopKTrajectoryBuffer:
             steps = torch.cat([steps, pad], 0) if pad is not None else steps
             mask = torch.arange(L, device=steps.device) < n
             padded.append(TensorDict(steps=steps, mask=mask, episode_return=ret.float(),
-                                     length=torch.tensor(n), order=torch.tensor(order),
-                                     batch_size=[]))
+                                     length=torch.tensor(n), batch_size=[]))
         self.episodes_seen += len(padded)
-        self._rb.extend(self._ranked(torch.stack(padded)))
-
-    def _ranked(self, episodes: TensorDictBase) -> TensorDictBase:
-        """``episodes`` with the ``"rank"`` the writer compares (float64: the tie term must not
-        vanish in the return's rounding)."""
-        rank = episodes.get("episode_return").double()
-        if self.ties == "newer":
-            rank = rank + episodes.get("order").double() * NEWER_TIE_STEP
-        episodes.set("rank", rank)
-        return episodes
+        if self.min_return is not None:
+            padded = [ep for ep in padded if ep.get("episode_return").item() > self.min_return]
+        if padded:
+            self._rb.extend(torch.stack(padded))
 
     def _episode_return(self, reward: torch.Tensor) -> torch.Tensor:
         """The sum over the steps of one reward per step (one agent's, with ``agent_index``)."""
@@ -254,7 +243,7 @@ class TopKTrajectoryBuffer:
         # The writer ranks by the returns it saw when the episodes were written: write them
         # again, in storage order, so that each keeps its slot and is ranked by its new return.
         self._rb.empty()
-        self._rb.extend(self._ranked(episodes))
+        self._rb.extend(episodes)
 
     # ---------------------------------------------------------------- reading
     def __len__(self) -> int:
@@ -298,9 +287,7 @@ class TopKTrajectoryBuffer:
         if "episodes" in state:
             eps = _td_load(state["episodes"])
             eps.get("steps").batch_size = eps.get("mask").shape  # [n, max_episode_length]
-            if "order" not in eps.keys():  # saved before arrival numbers were kept
-                eps.set("order", torch.arange(eps.shape[0]))
-            self._rb.extend(self._ranked(eps.to(self.device)))
+            self._rb.extend(eps.to(self.device))
         self.episodes_seen = int(state["episodes_seen"])
 
     def __repr__(self) -> str:
