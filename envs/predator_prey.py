@@ -81,6 +81,7 @@ __all__ = [
     "Scenario",
     "env",
     "parallel_env",
+    "plot_episode",
     "raw_env",
 ]
 
@@ -408,3 +409,52 @@ class raw_env(SimpleEnv, EzPickle):
 
 env = make_env(raw_env)
 parallel_env = parallel_wrapper_fn(env)
+
+#: Where a predator's observation (``Scenario.observation``) keeps what a picture needs.
+OBS_POSITION = slice(2, 4)
+OBS_PREY = slice(6, 12)
+OBS_PREY_HELD = slice(12, 15)
+
+
+def plot_episode(path, observations, *, payoff: float | None = None, title: str | None = None) -> None:
+    """Top-down PNG of predator-prey: the walled square, both predators' paths so far and where
+    they are, and the prey where predator 0 sees them now (filled while held).
+
+    Args:
+        path: the PNG to write.
+        observations: the predators' observations up to now, ``[t + 1, 2, 19]`` (the
+            ``("predator", "observation")`` of a rollout, the reset one first).
+
+    Keyword Args:
+        payoff (float, optional): the capture payoffs earned so far, shown in the title.
+        title (str, optional): the title's start (defaults to the step).
+    """
+    from torchrl_hrl.plotting import _pyplot
+
+    obs = np.asarray(observations, dtype=np.float64)
+    if obs.ndim != 3 or obs.shape[1:] != (NUM_PREDATORS, 19):
+        raise ValueError(f"observations must be [t + 1, {NUM_PREDATORS}, 19], got {obs.shape}")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.add_patch(plt.Rectangle((-ARENA, -ARENA), 2 * ARENA, 2 * ARENA, fill=False, lw=2, color="0.3"))
+    for k, color in enumerate(("tab:red", "tab:orange")):
+        path_k = obs[:, k, OBS_POSITION]
+        ax.plot(path_k[:, 0], path_k[:, 1], color=color, lw=1, alpha=0.6)
+        ax.add_patch(plt.Circle(path_k[-1], PREDATOR_SIZE, color=color, label=f"predator {k}"))
+    now = obs[-1, 0]
+    prey = now[OBS_PREY].reshape(len(PREY_NAMES), 2) + now[OBS_POSITION]
+    for i, (name, spec, color) in enumerate(zip(PREY_NAMES, PREY_SPEC, ("tab:blue", "tab:green", "tab:purple"),
+                                                strict=True)):
+        held = now[OBS_PREY_HELD][i] > 0.5
+        ax.add_patch(plt.Circle(prey[i], spec.size, color=color, fill=bool(held), lw=1.5,
+                                label=f"prey {name}" + (" (held)" if held else "")))
+        ax.annotate(name, prey[i], xytext=(4, 4), textcoords="offset points", fontsize=8)
+    head = title if title is not None else f"step {obs.shape[0] - 1}"
+    ax.set_title(head + ("" if payoff is None else f", payoffs so far {payoff:g}"))
+    ax.set_xlim(-1.1 * ARENA, 1.1 * ARENA)
+    ax.set_ylim(-1.1 * ARENA, 1.1 * ARENA)
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -13,7 +13,8 @@ names (and, with the run's seed, the values) of its metrics.csv. Writes RUN_DIR/
 ``--video`` draws the evaluation episode top-down, one frame per env step: the path so far, the
 subgoals the high level has set so far (absolute positions ``s_t + g_t``), the target and the
 arena (walls, and for the Ant tasks the chasm, movable blocks or apples); HAC's point task the
-same way (the subgoals are the level above's goals). For the MuJoCo tasks of gasil_mujoco the
+same way (the subgoals are the level above's goals); predator-prey's predators, their paths and
+the prey (filled while held), with the capture payoffs so far. For the MuJoCo tasks of gasil_mujoco the
 frames are MuJoCo's own rendering (headless through EGL). The other recipes have no picture:
 ``--video`` is refused in one line.
 """
@@ -250,9 +251,26 @@ def evaluate_ig_credit(module: ModuleType, cfg, path: Path) -> Evaluation:
 
 
 def evaluate_igasil_pettingzoo(module: ModuleType, cfg, path: Path) -> Evaluation:
-    """The matrix games' greedy joint action, or predator-prey's greedy episodes."""
+    """The matrix games' greedy joint action, or predator-prey's greedy episodes (and the first
+    of them again, to draw: the recipe's evaluation env is seeded the same way each time)."""
     policy = load_policy(path, module.make_env(cfg))
-    return Evaluation(module.evaluate(SimpleNamespace(policy=policy), cfg))
+    metrics = module.evaluate(SimpleNamespace(policy=policy), cfg)
+    if cfg.env in module.MATRIX:
+        return Evaluation(metrics)
+    from torchrl_hrl.envs.predator_prey import plot_episode
+
+    env = module.make_env(cfg)
+    env.set_seed(cfg.seed + 10_000)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        episode = env.rollout(10_000, policy, break_when_any_done=True)
+    env.close()
+
+    def draw(png: Path, ep, t: int) -> None:
+        obs = torch.cat([ep["predator", "observation"][:1], ep["next", "predator", "observation"][:t]])
+        payoff = ep["next", "predator", "info", "capture_payoff"][:t, 0].sum().item()
+        plot_episode(png, obs, payoff=payoff, title=f"{cfg.method}, step {t}")
+
+    return Evaluation(metrics, episode.cpu(), draw)
 
 
 def evaluate_qpd_pettingzoo(module: ModuleType, cfg, path: Path) -> Evaluation:
@@ -283,7 +301,7 @@ EVALUATORS: dict[str, Callable[[ModuleType, Any, Path], Evaluation]] = {
 
 
 #: the recipes whose evaluation returns an episode to draw or render.
-VIDEOS = ("hiro_point", "hiro_ant", "hac", "gasil_mujoco")
+VIDEOS = ("hiro_point", "hiro_ant", "hac", "gasil_mujoco", "igasil_pettingzoo")
 
 
 def video_refusal(recipe: str, cfg) -> str | None:
@@ -292,6 +310,8 @@ def video_refusal(recipe: str, cfg) -> str | None:
         return f"evaluate.py draws episodes of {sorted(VIDEOS)}, not {recipe!r}"
     if recipe == "hac" and cfg.env != "point":
         return f"HAC's {cfg.env} task has no top-down picture (its point task has)"
+    if recipe == "igasil_pettingzoo" and cfg.env != "predator_prey":
+        return f"the {cfg.env} game is one stateless step: nothing to watch (predator-prey has a picture)"
     return None
 
 

@@ -342,6 +342,21 @@ def test_igasil_pettingzoo_evaluation_equals_the_runs_final_one(tmp_path, flags)
     for key, value in summary.items():
         if key.startswith("eval/"):
             assert got[key] == value, key
+    video = tmp_path / "hunt.gif"
+    if "predator_prey" in flags:  # the hunt drawn top-down: steps 0, 20, 40, 60
+        out = evaluate.main([str(run), "--video", str(video), "--video-every", "20"])
+        assert out["video_frames"] == 4 and iio.imread(video, index=None).shape[0] == 4
+    else:
+        with pytest.raises(SystemExit, match="one stateless step: nothing to watch"):
+            evaluate.main([str(run), "--video", str(video)])
+
+
+def test_predator_prey_picture_refuses_other_shapes(tmp_path):
+    from torchrl_hrl.envs.predator_prey import plot_episode
+
+    with pytest.raises(ValueError, match=r"\[t \+ 1, 2, 19\]"):
+        plot_episode(tmp_path / "x.png", torch.zeros(5, 19))
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_ig_credit_policy_reloads_and_evaluates(tmp_path):
