@@ -57,3 +57,24 @@ def test_greedy_stats_of_a_smoke_run_count_every_move(tmp_path):
     assert out["shaped_reward_per_step"] <= 11.0 and out["captures_per_episode"] >= 0.0
     with pytest.raises(SystemExit):
         greedy.main([str(tmp_path / "nowhere")])
+
+
+probe = load_benchmark("igasil_discriminator_probe")
+
+
+def test_discriminator_probe_reads_every_move_of_every_agent(tmp_path):
+    recipe = study.recipe
+    run = tmp_path / "run"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--out", str(run)]))
+    out = probe.main([str(run), "--samples", "64"])
+    assert sorted(out) == ["agent 0", "agent 1"]
+    for row in out.values():
+        assert len(row["mean_logit_per_move"]) == 5
+        assert abs(sum(row["argmax_share_per_move"]) - 1.0) < 1e-6
+        assert sum(row["replay_moves"]) == sum(row["good_moves"]) == 64
+        assert row["logit_spread_over_moves"] >= 0.0
+    iddpg = tmp_path / "iddpg"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--method", "iddpg",
+                                     "--out", str(iddpg)]))
+    with pytest.raises(SystemExit, match="only igasil has discriminators"):
+        probe.main([str(iddpg)])
