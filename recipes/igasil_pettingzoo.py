@@ -93,6 +93,8 @@ class Config(RunConfig):
     """IGASIL's r_imit: log D - log(1 - D), the survival bonus -log(1 - D), or log D."""
     imitation_clip: float = 0.0
     """Clip r_imit to [-c, c] before lambda (0: no clipping)."""
+    center_imitation: bool = False
+    """Subtract each agent's mean r_imit over the replay sample (no per-step offset; not in the source)."""
     eval_episodes: int = 5
     """Greedy evaluation episodes (predator-prey)."""
     distance_shaping: float = 0.0
@@ -178,6 +180,7 @@ def make_agent(cfg: Config, env: EnvBase, device):
         curriculum_frames=cfg.curriculum_frames, priority_decay=cfg.priority_decay,
         subtrajectory_length=cfg.subtrajectory_length or None, reward_form=cfg.reward_form,
         clip=(-cfg.imitation_clip, cfg.imitation_clip) if cfg.imitation_clip > 0 else None,
+        center=cfg.center_imitation,
         **({"rank_key": (group, "info", "capture_payoff"), "min_return": 0.0}
            if cfg.rank_by == "capture_payoff" else {}))
     return make_igasil(ddpg, max_episode_length=cfg.episode_length, settings=settings)

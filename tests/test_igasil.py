@@ -215,6 +215,28 @@ def test_discriminator_learns_to_tell_good_pairs_from_replay_and_the_reward_foll
     assert (r[: len(good)] > 11.0 + 1.0).all() and (r[len(good):] < 5.0 - 1.0).all()
 
 
+def test_centered_imitation_reward_keeps_its_differences_without_the_offset():
+    """center=True: per agent, the imitation part of the shaped reward averages 0 over the
+    sample and differs between pairs exactly as the uncentered one does."""
+    torch.manual_seed(0)
+    agents = []
+    for center in (False, True):
+        torch.manual_seed(0)
+        ddpg = make_multiagent_ddpg(*specs(obs=1, act=3), group="agent", batch_size=64)
+        agent = make_igasil(ddpg, max_episode_length=1, settings=SelfImitationSettings(
+            discriminator_lr=1e-2, imitation_ramp_frames=0, imitation_coef=2.0, center=center))
+        agent.extend(_good_matrix_frames(action=0, reward=11.0))
+        replay = _good_matrix_frames(action=2, reward=5.0, b=64)
+        for _ in range(50):
+            agent.train_discriminator(replay)
+        agents.append(agent)
+    batch = torch.cat([_good_matrix_frames(0, 5.0), _good_matrix_frames(2, 5.0, b=24)])
+    plain, centered = (a.shaped(batch.clone())["next", "agent", "reward"] - 5.0 for a in agents)
+    assert centered.mean(0).abs().max() < 1e-5  # [N, 1]: no offset for either agent
+    assert plain.mean(0).abs().min() > 0.5  # the offset the uncentered form has
+    torch.testing.assert_close(centered, plain - plain.mean(0, keepdim=True), atol=1e-5, rtol=0)
+
+
 def _good_matrix_frames(action, reward, b=8):
     frames = transitions(b, obs=1, act=3, reward=torch.full((b, N, 1), reward))
     frames["agent", "observation"] = torch.ones(b, N, 1)

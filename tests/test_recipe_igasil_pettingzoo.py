@@ -90,10 +90,11 @@ def test_predator_prey_can_rank_good_episodes_by_capture_payoffs(tmp_path):
     """--rank-by capture_payoff: the good-trajectory buffers rank by the payoffs alone and keep
     only episodes that earned a capture; until then IGASIL is DDPG on the shaped reward."""
     cfg = recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--rank-by",
-                               "capture_payoff", "--out", str(tmp_path / "rank")])
+                               "capture_payoff", "--center-imitation", "--out", str(tmp_path / "rank")])
     env = recipe.make_env(cfg)
     agent = recipe.make_agent(cfg, env, "cpu")
     assert agent.settings.rank_key == ("predator", "info", "capture_payoff")
+    assert agent.settings.center and agent.reward.center
     assert {b.min_return for b in agent.buffers} == {0.0}
     summary = recipe.main(cfg)
     last = rows(tmp_path / "rank" / "metrics.csv")[-1]

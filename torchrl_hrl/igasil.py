@@ -64,6 +64,9 @@ class SelfImitationSettings:
         reward_form (str): one of ``REWARD_FORMS``; ``"logit"`` is ``log D - log(1 - D)``,
             ``"neg_log_one_minus_expert_prob"`` with ``clip`` the survival-bonus form.
         clip (tuple of float or None): bounds on ``r_imit`` before ``lambda``.
+        center (bool): subtract each agent's mean ``r_imit`` over the replay sample (after
+            clipping), so that the imitation reward has no per-step offset, only its differences
+            between pairs (not in the source; :class:`DiscriminatorReward`'s ``center``).
         rank_key (NestedKey or None): the per-agent entry under ``"next"`` whose sum over an
             episode ranks the good-trajectory buffers (e.g. a task payoff in the infos while the
             agents learn from a shaped reward); ``None``: the group's reward.
@@ -85,6 +88,7 @@ class SelfImitationSettings:
     imitation_ramp_frames: int = 100_000
     reward_form: str = "logit"
     clip: tuple[float, float] | None = None
+    center: bool = False
     rank_key: NestedKey | None = None
     min_return: float | None = None
 
@@ -320,7 +324,7 @@ def make_igasil(
         action_key=keys["action"],
     )
     reward = DiscriminatorReward(discriminator, form=settings.reward_form, coef=0.0,
-                                 clip=settings.clip, reward_key=keys["reward"],
+                                 clip=settings.clip, center=settings.center, reward_key=keys["reward"],
                                  out_key=keys["reward"])
     return IGASIL(ddpg=ddpg, buffers=buffers, discriminator=discriminator,
                   optimizer=torch.optim.Adam(discriminator.parameters(),
