@@ -245,24 +245,30 @@ def plot_credit(path, episode, credit_key) -> None:
     plt.close(fig)
 
 
+def make_learners(cfg: Config, env, device=None) -> tuple[PPO, IGCreditDecomposition | None]:
+    """PPO, and for ``--method ig_credit`` the credit decomposition with its return predictor."""
+    ppo = make_ppo(env.observation_spec, env.full_action_spec, num_cells=cfg.num_cells, lr=cfg.lr,
+                   gamma=cfg.gamma, lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon,
+                   critic_coeff=cfg.critic_coeff, entropy_coeff=cfg.entropy_coeff,
+                   reward_scale=cfg.reward_scale, device=device)
+    if cfg.method != "ig_credit":
+        return ppo, None
+    width = env.observation_spec["observation"].shape[-1] + env.action_spec.shape[-1]
+    credit = IGCreditDecomposition(
+        ["observation", "action"], width, hidden_size=cfg.hidden_size, n_steps=cfg.ig_steps,
+        residual=cfg.residual, completeness_tol=cfg.completeness_tol,
+        unfinished="reward", max_episode_length=episode_steps(cfg),
+        capacity=cfg.predictor_capacity, lr=cfg.predictor_lr,
+        aux_weight=cfg.aux_weight, return_scale=return_scale(cfg)).to(device)
+    return ppo, credit
+
+
 def main(cfg: Config) -> dict:
     run = Run.start("ig_credit", cfg)
     saved = run.resume_state["agent"]["norm"] if run.resume_state is not None else None
     env = make_env(cfg, cfg.num_envs, saved)
     eval_env = make_env(cfg, eval_episodes(cfg) if cfg.env == "choice" else 1, norm_of(env))
-    ppo = make_ppo(env.observation_spec, env.full_action_spec, num_cells=cfg.num_cells, lr=cfg.lr,
-                   gamma=cfg.gamma, lmbda=cfg.lmbda, clip_epsilon=cfg.clip_epsilon,
-                   critic_coeff=cfg.critic_coeff, entropy_coeff=cfg.entropy_coeff,
-                   reward_scale=cfg.reward_scale, device=run.device)
-    credit = None
-    if cfg.method == "ig_credit":
-        width = env.observation_spec["observation"].shape[-1] + env.action_spec.shape[-1]
-        credit = IGCreditDecomposition(
-            ["observation", "action"], width, hidden_size=cfg.hidden_size, n_steps=cfg.ig_steps,
-            residual=cfg.residual, completeness_tol=cfg.completeness_tol,
-            unfinished="reward", max_episode_length=episode_steps(cfg),
-            capacity=cfg.predictor_capacity, lr=cfg.predictor_lr,
-            aux_weight=cfg.aux_weight, return_scale=return_scale(cfg)).to(run.device)
+    ppo, credit = make_learners(cfg, env, run.device)
     agent = Checkpointed(ppo, credit, env)
     state = LoopState.from_dict(run.restore(agent))
     env.set_seed(cfg.seed + state.frames)

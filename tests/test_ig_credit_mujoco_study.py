@@ -34,3 +34,25 @@ def test_the_ratio_row_says_when_it_cannot_be_a_ratio():
 def test_bad_flags_are_refused(tmp_path, argv):
     with pytest.raises(SystemExit, match="error"):
         study.main([*argv, "--out", str(tmp_path / "study")])
+
+
+probe = load_benchmark("ig_credit_probe")
+
+
+def test_the_credit_probe_compares_credit_and_env_reward_per_episode(tmp_path):
+    recipe = probe.recipe
+    run = tmp_path / "cheetah"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "halfcheetah", "--method", "ig_credit",
+                                     "--max-episode-steps", "40", "--total-frames", "640",
+                                     "--out", str(run)]))
+    rows = probe.main([str(run)])
+    assert len(rows) == 8  # the smoke preset's 8 envs, one whole episode each
+    for r in rows:
+        assert -1.0 <= r["corr_per_step"] <= 1.0 and -1.0 <= r["corr_per_window"] <= 1.0
+        assert r["reward_std"] > 0.0 and r["frames"] == 640
+    ppo = tmp_path / "ppo"
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "halfcheetah", "--method", "ppo",
+                                     "--max-episode-steps", "40", "--total-frames", "320",
+                                     "--out", str(ppo)]))
+    with pytest.raises(SystemExit, match="not an ig_credit run on a delayed MuJoCo task"):
+        probe.main([str(ppo)])
