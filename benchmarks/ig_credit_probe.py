@@ -5,7 +5,9 @@
 Loads the run's ``checkpoint.pt`` (PPO, the return predictor, the observation normaliser) into
 what its ``config.json`` describes, collects one batch of whole episodes with the policy as it
 acts (``num_envs`` episodes), redistributes their delayed returns with the run's
-``IGCreditDecomposition`` and prints, per episode: the return, the credit at the first and at the
+``IGCreditDecomposition`` and prints, per episode: the return and the predictor's prediction of it
+(these episodes are new to it: the error it logs, ``train/predictor_last_error``, is on stored
+episodes it trains on), the credit at the first and at the
 last step (where the residual goes), the correlation of the credit with the env's undelayed
 per-step reward (``undelayed_reward``, which the agent never sees) per step and summed over
 windows of the delay, and the two rewards' standard deviations over the steps. A credit that
@@ -55,13 +57,15 @@ def probe(run: Path, seed: int = 123) -> list[dict]:
         batch = env.rollout(recipe.episode_steps(cfg), ppo.actor, break_when_any_done=False)
     env.close()
     got = credit(batch.clone())["next", "credit_reward"].squeeze(-1)  # [num_envs, T]
+    x = torch.cat([batch.get(k).reshape(*batch.shape, -1).float() for k in credit.in_keys], -1)
+    predicted = credit.predictor(x)[:, -1, 0] * credit.return_scale  # whole episodes: the last step
     reward = batch["next", "undelayed_reward"].squeeze(-1)
     delay = cfg.delay
     rows = []
-    for c, r in zip(got, reward, strict=True):
+    for c, r, g in zip(got, reward, predicted, strict=True):
         n = (r.numel() // delay) * delay
         rows.append({
-            "return": r.sum().item(), "credit_first_step": c[0].item(), "credit_last_step": c[-1].item(),
+            "return": r.sum().item(), "predicted_return": g.item(), "credit_first_step": c[0].item(), "credit_last_step": c[-1].item(),
             "corr_per_step": _corr(c, r),
             "corr_per_window": _corr(c[:n].reshape(-1, delay).sum(-1), r[:n].reshape(-1, delay).sum(-1)),
             "credit_std": c.std().item(), "reward_std": r.std().item(),
@@ -77,11 +81,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     a = p.parse_args(argv)
     rows = probe(a.run, a.seed)
     print(f"{a.run} at {rows[0]['frames']} frames")
-    print("| episode | return | credit, first step | credit, last step | corr per step | corr per "
+    print("| episode | return | predicted | credit, first step | credit, last step | corr per step | corr per "
           "delay window | credit std | reward std |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for i, r in enumerate(rows):
-        print(f"| {i} | {r['return']:.1f} | {r['credit_first_step']:.1f} | {r['credit_last_step']:.1f} | "
+        print(f"| {i} | {r['return']:.1f} | {r['predicted_return']:.1f} | {r['credit_first_step']:.1f} | {r['credit_last_step']:.1f} | "
               f"{r['corr_per_step']:.3f} | {r['corr_per_window']:.3f} | {r['credit_std']:.2f} | "
               f"{r['reward_std']:.2f} |")
     return rows

@@ -49,7 +49,7 @@ def test_the_credit_probe_compares_credit_and_env_reward_per_episode(tmp_path):
     assert len(rows) == 8  # the smoke preset's 8 envs, one whole episode each
     for r in rows:
         assert -1.0 <= r["corr_per_step"] <= 1.0 and -1.0 <= r["corr_per_window"] <= 1.0
-        assert r["reward_std"] > 0.0 and r["frames"] == 640
+        assert r["reward_std"] > 0.0 and r["frames"] == 640 and isinstance(r["predicted_return"], float)
     ppo = tmp_path / "ppo"
     recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "halfcheetah", "--method", "ppo",
                                      "--max-episode-steps", "40", "--total-frames", "320",
