@@ -114,12 +114,14 @@ PRESETS = {
     "paper": dict(total_frames=20_000),
 }
 #: Predator-prey's own defaults (episodes of 60 steps, MADDPG's batch of 1,024; 10 updates per 100
-#: frames at lr 1e-3, where MADDPG's one at 1e-2 let the greedy predators collapse onto one move:
-#: docs/igasil.md).
+#: frames at lr 1e-3, where MADDPG's one at 1e-2 let the greedy predators collapse onto one move;
+#: IGASIL ranks its good episodes by the capture payoffs and imitates with the authors' code's
+#: survival form -log(1 - D), the one variant that did not collapse: docs/igasil.md).
 PREDATOR_PREY = dict(episode_length=60, total_frames=300_000, eval_every=15_000, checkpoint_every=15_000,
                      frames_per_batch=100, updates_per_batch=10, lr=1e-3, warmup_frames=6_000,
                      batch_size=1024, buffer_size=1_000_000, imitation_ramp_frames=50_000,
-                     curriculum_frames=150_000, imitation_coef=1.0, distance_shaping=0.1)
+                     curriculum_frames=150_000, imitation_coef=1.0, distance_shaping=0.1,
+                     rank_by="capture_payoff", reward_form="neg_log_one_minus_expert_prob")
 
 
 def parse_config(argv: list[str]) -> Config:

@@ -65,7 +65,9 @@ probe = load_benchmark("igasil_discriminator_probe")
 def test_discriminator_probe_reads_every_move_of_every_agent(tmp_path):
     recipe = study.recipe
     run = tmp_path / "run"
-    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--out", str(run)]))
+    # ranked by the shaped reward, so that the smoke run's buffers hold episodes (no capture in it)
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--rank-by", "reward",
+                                     "--out", str(run)]))
     out = probe.main([str(run), "--samples", "64"])
     assert sorted(out) == ["agent 0", "agent 1"]
     for row in out.values():
@@ -78,3 +80,7 @@ def test_discriminator_probe_reads_every_move_of_every_agent(tmp_path):
                                      "--out", str(iddpg)]))
     with pytest.raises(SystemExit, match="only igasil has discriminators"):
         probe.main([str(iddpg)])
+    empty = tmp_path / "empty"  # the default capture ranking: nothing captured, nothing trained
+    recipe.main(recipe.parse_config(["--preset", "smoke", "--env", "predator_prey", "--out", str(empty)]))
+    with pytest.raises(SystemExit, match="buffers are empty"):
+        probe.main([str(empty)])

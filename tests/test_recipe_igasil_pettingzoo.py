@@ -40,6 +40,7 @@ def test_predator_prey_runs_whole_episodes(tmp_path, method):
     # trained on the shaped reward, evaluated on the capture payoffs alone (integers)
     cfg = recipe.parse_config(["--env", "predator_prey"])
     assert (cfg.distance_shaping, cfg.updates_per_batch, cfg.lr) == (0.1, 10, 1e-3)
+    assert (cfg.rank_by, cfg.reward_form) == ("capture_payoff", "neg_log_one_minus_expert_prob")
     assert float(summary["eval/return"]).is_integer()
 
 
