@@ -86,7 +86,8 @@ class Config(RunConfig):
     curriculum_frames: int = 1_000
     """Frames over which the good pairs' weight base rises from 0.8 to 1."""
     priority_decay: float = 0.01
-    """Each stored good return loses this fraction of its magnitude per batch that inserts."""
+    """Each stored good return loses this fraction of its magnitude per batch in which an episode
+    ends (inserted or not: with --rank-by capture_payoff most are not)."""
     subtrajectory_length: int = 0
     """IGASIL's sub-trajectory buffer: pieces of this many steps (0: whole episodes)."""
     reward_form: Literal["logit", "neg_log_one_minus_expert_prob", "log_expert_prob"] = "logit"

@@ -48,8 +48,8 @@ class SelfImitationSettings:
 
     Attributes:
         capacity (int): ``K``, the episodes each agent's good-trajectory buffer keeps (32).
-        priority_decay (float): each stored return loses this fraction of its magnitude on every
-            inserted episode (0.01).
+        priority_decay (float): each stored return loses this fraction of its magnitude once per
+            :meth:`IGASIL.extend` in which an episode ended (0.01; the source: per inserted episode).
         subtrajectory_length (int or None): rank pieces of this many steps instead of whole
             episodes (the sub-trajectory buffer); ``None``: whole episodes.
         discriminator_cells (tuple of int): hidden layers of each agent's discriminator.
