@@ -52,14 +52,16 @@ class Evaluation:
 
     Attributes:
         metrics: the recipe's ``eval/`` metrics.
-        episode: one deterministic episode ``[T]`` (for the video), or ``None``.
+        episode: one deterministic episode ``[T]`` (for the video), or ``None``; or a function
+            that makes it, when the evaluation itself does not keep one (then it runs only for a
+            video).
         draw: ``draw(png_path, episode, t)`` draws the episode's first ``t`` steps top-down.
         frames: ``frames(every)``: the env's own rendering of an evaluation episode instead,
             ``[N, H, W, 3]`` uint8 at steps 0, ``every``, 2 ``every``, ...
     """
 
     metrics: dict[str, float]
-    episode: Any = None
+    episode: Any | Callable[[], Any] = None
     draw: Callable[[Path, Any, int], None] | None = None
     frames: Callable[[int], Any] | None = None
 
@@ -251,26 +253,29 @@ def evaluate_ig_credit(module: ModuleType, cfg, path: Path) -> Evaluation:
 
 
 def evaluate_igasil_pettingzoo(module: ModuleType, cfg, path: Path) -> Evaluation:
-    """The matrix games' greedy joint action, or predator-prey's greedy episodes (and the first
-    of them again, to draw: the recipe's evaluation env is seeded the same way each time)."""
+    """The matrix games' greedy joint action, or predator-prey's greedy episodes (and, for a
+    video, the first of them again: the recipe's evaluation env is seeded the same way each time)."""
     policy = load_policy(path, module.make_env(cfg))
     metrics = module.evaluate(SimpleNamespace(policy=policy), cfg)
     if cfg.env in module.MATRIX:
         return Evaluation(metrics)
     from torchrl_hrl.envs.predator_prey import plot_episode
 
-    env = module.make_env(cfg)
-    env.set_seed(cfg.seed + 10_000)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        episode = env.rollout(10_000, policy, break_when_any_done=True)
-    env.close()
+    @torch.no_grad()
+    def first_episode():
+        env = module.make_env(cfg)
+        env.set_seed(cfg.seed + 10_000)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            episode = env.rollout(10_000, policy, break_when_any_done=True)
+        env.close()
+        return episode.cpu()
 
     def draw(png: Path, ep, t: int) -> None:
         obs = torch.cat([ep["predator", "observation"][:1], ep["next", "predator", "observation"][:t]])
         payoff = ep["next", "predator", "info", "capture_payoff"][:t, 0].sum().item()
         plot_episode(png, obs, payoff=payoff, title=f"{cfg.method}, step {t}")
 
-    return Evaluation(metrics, episode.cpu(), draw)
+    return Evaluation(metrics, first_episode, draw)
 
 
 def evaluate_qpd_pettingzoo(module: ModuleType, cfg, path: Path) -> Evaluation:
@@ -335,12 +340,12 @@ def write_video(path: Path, evaluation: Evaluation, *, every: int = 1, fps: int 
     if evaluation.frames is not None:
         frames = list(evaluation.frames(every))
     else:
-        steps = evaluation.episode.shape[0]
+        episode = evaluation.episode() if callable(evaluation.episode) else evaluation.episode
         frames = []
         with tempfile.TemporaryDirectory() as tmp:
             png = Path(tmp) / "frame.png"
-            for t in tqdm(range(0, steps + 1, every), desc="video", unit="frame"):
-                evaluation.draw(png, evaluation.episode, t)
+            for t in tqdm(range(0, episode.shape[0] + 1, every), desc="video", unit="frame"):
+                evaluation.draw(png, episode, t)
                 frames.append(iio.imread(png)[..., :3])
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".gif":
