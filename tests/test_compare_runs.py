@@ -35,3 +35,16 @@ def test_bad_argument_fails_clearly(tmp_path):
     res = subprocess.run([sys.executable, str(SCRIPT), "no-label", "--out", str(tmp_path / "x.png")],
                          capture_output=True, text=True)
     assert res.returncode != 0 and "LABEL=RUN_DIR" in res.stderr
+
+
+def test_ratio_to_a_reference_run(tmp_path):
+    ref = fake_run(tmp_path / "ref", [2.0, 4.0, 8.0])
+    run = fake_run(tmp_path / "run", [1.0, 1.0, 6.0])
+    out = subprocess.run([sys.executable, str(SCRIPT), f"ref={ref}", f"run={run}", "--ratio-to", "ref",
+                          "--at-least", "0.5", "--out", str(tmp_path / "r.png")],
+                         capture_output=True, text=True, check=True).stdout
+    assert "| 10 | 0.50 |" in out and "| 20 | 0.25 |" in out and "| 30 | 0.75 |" in out
+    assert "run: >= 0.5 of ref at 2 of 3 common evaluations" in out
+    bad = subprocess.run([sys.executable, str(SCRIPT), f"ref={ref}", "--ratio-to", "nope",
+                          "--out", str(tmp_path / "x.png")], capture_output=True, text=True)
+    assert bad.returncode != 0 and "'nope' is none of the runs' labels" in bad.stderr
