@@ -63,8 +63,8 @@ def print_ratios(curves: dict, reference: str, at_least: float | None) -> None:
     """Each run's value over the reference run's, at the frames both evaluated."""
     if reference not in curves:
         raise SystemExit(f"--ratio-to {reference!r} is none of the runs' labels: {list(curves)}")
-    ref = dict(zip(*curves[reference]))
-    others = {label: dict(zip(*xy)) for label, xy in curves.items() if label != reference}
+    ref = dict(zip(*curves[reference], strict=True))
+    others = {label: dict(zip(*xy, strict=True)) for label, xy in curves.items() if label != reference}
     frames = sorted(set(ref).intersection(*others.values()))
     print(f"\n| frames | {' | '.join(f'{label} / {reference}' for label in others)} |")
     print("|---|" + "---|" * len(others))
