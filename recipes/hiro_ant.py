@@ -5,9 +5,10 @@
     python recipes/hiro_ant.py --preset smoke           # under a minute, what CI runs
     python recipes/hiro_ant.py --workers 4              # TorchRL multi-process collection
     python recipes/hiro_ant.py --ray --workers 4        # TorchRL's Ray collector (pip install .[ray])
-    python recipes/hiro_ant.py --compile                # torch.compile the update steps
+    python recipes/hiro_ant.py --compile                # torch.compile the updates and the policy
     python recipes/hiro_ant.py --out runs/x --resume    # continue a run from its checkpoint
     python recipes/hiro_ant.py --device cuda            # nets and replay on GPU, envs on the CPU
+    python recipes/hiro_ant.py --device cuda --compile --cudagraphs   # and replay CUDA graphs
 
 Writes config.json, metrics.csv (a row per batch), summary.json, checkpoint.pt, policy.pt,
 learning_curve.png and trajectory.png (top-down, with the subgoals) into --out (default
@@ -57,7 +58,9 @@ class Config(RunConfig):
     frames_per_batch: int = 100
     """Frames per collector batch; updates follow each batch."""
     compile: bool = False
-    """torch.compile both levels' update steps."""
+    """torch.compile both levels' update steps and the policy the collector runs."""
+    cudagraphs: bool = False
+    """Replay both levels' update steps and the collector's policy from CUDA graphs (--device cuda)."""
     max_episode_steps: int = 500
     """Episode length (HIRO: 500)."""
     warmup_frames: int = 2_500
@@ -113,6 +116,9 @@ def parse_config(argv: list[str]) -> Config:
             raise SystemExit(f"error: --{flag} must be >= 1, got {value}")
     if cfg.workers < 0:
         raise SystemExit(f"error: --workers must be >= 0, got {cfg.workers}")
+    if cfg.cudagraphs and torch.device(cfg.device).type != "cuda":
+        raise SystemExit(f"error: --cudagraphs needs --device cuda, got --device {cfg.device} "
+                         "(a CUDA graph is captured on a GPU)")
     return cfg
 
 
@@ -198,7 +204,11 @@ def make_collector(cfg: Config, agent: HIRO, frames_done: int = 0,
     env_fn = env_factory(cfg, agent)
     common = dict(frames_per_batch=cfg.frames_per_batch,
                   total_frames=cfg.total_frames - frames_done, policy_device=device,
-                  env_device="cpu", storing_device=device)
+                  env_device="cpu", storing_device=device,
+                  # the collector compiles its policy on its first batch (no recompiles after:
+                  # tests/test_hiro_ant_compile.py counts them)
+                  compile_policy={"warmup": 1} if cfg.compile else None,
+                  cudagraph_policy=cfg.cudagraphs or None)
     seed = cfg.seed + frames_done
     if cfg.ray:
         try:
@@ -243,7 +253,7 @@ def build_agent(cfg: Config, info, device: torch.device | str = "cpu") -> HIRO:
         low_observation_dims=list(range(2, info.observation_space["observation"].shape[0])),
         td3=TD3Settings(num_cells=cfg.num_cells, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
                         batch_size=cfg.batch_size, buffer_size=cfg.buffer_size,
-                        compile=cfg.compile),
+                        compile=cfg.compile, cudagraphs=cfg.cudagraphs),
         low_sigma=cfg.low_sigma, high_sigma=cfg.high_sigma, high_reward_scale=cfg.high_reward_scale,
         correction=cfg.correction, correction_dtype=CORRECTION_DTYPES[cfg.correction_dtype],
         device=device,

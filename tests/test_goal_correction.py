@@ -193,6 +193,21 @@ def test_bfloat16_autocast_scores_like_float32_and_still_recovers_the_true_goal(
     torch.testing.assert_close(out["goal"], g_true)
 
 
+def test_the_compiled_correction_scores_as_the_eager_one_with_the_same_parameters():
+    actor = _actor(_Net(3))
+    s0, g_true = _inputs(32, seed=2)
+    td = _rollout(actor, s0, g_true, c=5)
+    eager, compiled = _correction(actor), _correction(actor, compile=True)
+    assert compiled.compiled and compiled.low_actor is actor
+    candidates = eager.sample_candidates(td["observation"], td["goal"], td["next", "observation"])
+    torch.testing.assert_close(compiled.score_candidates(td, candidates),
+                               eager.score_candidates(td, candidates))
+    with torch.no_grad():  # a changed low level reaches the compiled scorer too
+        actor.module.net[0].bias.add_(0.5)
+    torch.testing.assert_close(compiled.score_candidates(td, candidates),
+                               eager.score_candidates(td, candidates))
+
+
 def test_autocast_dtype_reaches_the_actor_and_is_checked():
     seen = []
 

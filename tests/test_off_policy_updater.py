@@ -90,3 +90,47 @@ def test_the_compiled_step_matches_eager_and_compiles_once():
         torch.testing.assert_close(compiled.step(batch.clone()), eager.step(batch.clone()))
     assert compiled_graph_count() == graphs, "the compiled step recompiled during the run"
     torch.testing.assert_close(snapshot(compiled)["actor"], snapshot(eager)["actor"])
+
+
+@pytest.mark.filterwarnings("ignore:cudagraphs=True without CUDA")
+def test_the_cudagraph_step_keeps_its_gradients_in_place_and_matches_eager():
+    # On CPU CudaGraphModule runs the steps as they are; what is checked is the discipline a
+    # capture relies on: every gradient keeps its memory from update to update.
+    # No target-policy noise: the two updaters would draw from one global stream in turn.
+    eager = td3_updater(policy_noise=0.0)
+    graphed = td3_updater(policy_noise=0.0, cudagraphs=True, cudagraph_warmup=2)
+    params = graphed.actor_params + graphed.critic_params
+    grads = []
+    for i, batch in enumerate(batches(6)):
+        torch.testing.assert_close(graphed.step(batch.clone()), eager.step(batch.clone()))
+        if i == 1:  # from here on every parameter has been through a full update
+            grads = [p.grad for p in params]
+        elif i > 1:
+            assert all(p.grad is g for p, g in zip(params, grads, strict=True))
+    for key in ("actor", "critic", "target"):
+        torch.testing.assert_close(snapshot(graphed)[key], snapshot(eager)[key])
+
+
+@pytest.mark.filterwarnings("ignore:cudagraphs=True without CUDA")
+def test_a_non_finite_loss_is_refused_under_cudagraphs_too():
+    updater = td3_updater(cudagraphs=True)
+    updater.step(batches(1)[0])
+    bad = batches(1, seed=2)[0]
+    bad["next", "reward"][0] = float("nan")
+    before = snapshot(updater)
+    with pytest.raises(FloatingPointError, match="non-finite loss at update 1"):
+        updater.step(bad)
+    assert all(not changed(before[k], snapshot(updater)[k]) for k in before)
+    assert all(p.grad is None or not p.grad.any() for p in updater.critic_params)
+
+
+def test_cudagraphs_without_cuda_say_the_steps_run_eagerly():
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.warns(UserWarning, match="cudagraphs=True without CUDA"):
+        td3_updater(cudagraphs=True)
+
+
+def test_cudagraph_warmup_must_be_positive():
+    with pytest.raises(ValueError, match="cudagraph_warmup"):
+        td3_updater(cudagraphs=True, cudagraph_warmup=0)

@@ -114,7 +114,10 @@ class TD3Settings:
         policy_noise / noise_clip: TD3's target policy smoothing (the default loss factory).
         batch_size: transitions per update, per level.
         buffer_size: replay capacity, per level.
-        compile: ``torch.compile`` both levels' update steps.
+        compile: ``torch.compile`` both levels' update steps and the goal correction's scoring
+            forward (the policy is the collector's to compile: ``compile_policy``).
+        cudagraphs: replay both levels' update steps from CUDA graphs (networks and buffers on
+            a CUDA ``device``; see :class:`OffPolicyUpdater`).
     """
 
     num_cells: tuple[int, ...] = (300, 300)
@@ -128,6 +131,7 @@ class TD3Settings:
     batch_size: int = 100
     buffer_size: int = 200_000
     compile: bool = False
+    cudagraphs: bool = False
 
     def __post_init__(self):
         for name in ("policy_delay", "batch_size", "buffer_size"):
@@ -603,7 +607,8 @@ def make_hiro(
     _point_loss_at(high_loss_module, "high", reward=reward_key, action=goal_key,
                    value=high_critic.out_keys[0])
     updater_kwargs = dict(actor_lr=td3.actor_lr, critic_lr=td3.critic_lr, gamma=td3.gamma,
-                          tau=td3.tau, policy_delay=td3.policy_delay, compile=td3.compile)
+                          tau=td3.tau, policy_delay=td3.policy_delay, compile=td3.compile,
+                          cudagraphs=td3.cudagraphs)
 
     # A stochastic actor explores by sampling; a deterministic one gets Gaussian noise.
     high_policy = high_actor
@@ -630,7 +635,7 @@ def make_hiro(
         correction_transform = OffPolicyGoalCorrection(
             low_actor, goal_dims, goal_low, goal_high, corr_low, corr_high,
             num_candidates=num_candidates, observation_key=observation_key, goal_key=goal_key,
-            action_key=action_key, autocast_dtype=correction_dtype,
+            action_key=action_key, autocast_dtype=correction_dtype, compile=td3.compile,
         )
     low_keys = [observation_key, goal_key, action_key,
                 ("next", observation_key), ("next", goal_key), ("next", intrinsic_key),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -27,6 +28,16 @@ def _compiled(fn):
     if "isolate_recompiles" in inspect.signature(torch.compile).parameters:
         return torch.compile(fn, isolate_recompiles=True)
     return torch.compile(fn)
+
+
+def _graphed(fn, *, takes_batch: bool, warmup: int):
+    """``fn`` replayed from a captured CUDA graph after ``warmup`` eager calls (tensordict's
+    ``CudaGraphModule``, what TorchRL's sota scripts use)."""
+    from tensordict.nn import CudaGraphModule
+
+    # in_keys=[]: a TensorDict in, a TensorDict out; None: plain arguments (here none).
+    return CudaGraphModule(fn, warmup=warmup, in_keys=[] if takes_batch else None,
+                           out_keys=[] if takes_batch else None)
 
 
 def compiled_graph_count() -> int:
@@ -57,6 +68,15 @@ class OffPolicyUpdater(PartsState):
             from them the optimiser steps and the target update (the finite-loss check sits
             between the two, so a bad batch changes nothing). The first calls are slow while
             it compiles; :func:`compiled_graph_count` counts the compilations.
+        cudagraphs: replay the same steps from CUDA graphs, each captured after
+            ``cudagraph_warmup`` eager calls (with ``compile`` too: the compiled steps are
+            captured). Capture needs every tensor the steps touch to keep its memory: the
+            gradients are zeroed in place rather than freed, the optimisers are ``capturable``
+            on CUDA, and every batch must have the first one's shape and device. Without CUDA
+            the steps run eagerly, with the same in-place discipline, and a warning says so
+            (tensordict's ``CudaGraphModule`` is not built then: it would take TensorDicts out
+            of torch's pytree registry for the whole process).
+        cudagraph_warmup: eager calls of each step before its capture.
         name: used in error messages (for example ``"low"``).
 
     Examples:
@@ -90,6 +110,8 @@ class OffPolicyUpdater(PartsState):
         tau: float = 0.005,
         policy_delay: int = 2,
         compile: bool = False,
+        cudagraphs: bool = False,
+        cudagraph_warmup: int = 5,
         name: str = "",
     ):
         if not hasattr(loss, "actor_network_params"):
@@ -107,13 +129,27 @@ class OffPolicyUpdater(PartsState):
         actor_ids = {id(p) for p in actor_params}
         critic_params = [p for p in loss.parameters() if p.requires_grad and id(p) not in actor_ids]
         self.actor_params, self.critic_params = actor_params, critic_params
-        self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr)
-        self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr)
+        self.cudagraphs = bool(cudagraphs)
+        # A captured optimiser step must keep its step counters on the device.
+        capturable = self.cudagraphs and any(p.is_cuda for p in critic_params)
+        self.actor_optim = torch.optim.Adam(actor_params, lr=actor_lr, capturable=capturable)
+        self.critic_optim = torch.optim.Adam(critic_params, lr=critic_lr, capturable=capturable)
         self.num_updates = 0
         self.compiled = bool(compile)
         wrap = _compiled if compile else (lambda fn: fn)
-        self._full, self._critic = wrap(self._full_backward), wrap(self._critic_backward)
-        self._apply_critic, self._apply_all = wrap(self._critic_optim_step), wrap(self._all_optim_step)
+        steps = {"_full": (self._full_backward, True), "_critic": (self._critic_backward, True),
+                 "_apply_critic": (self._critic_optim_step, False),
+                 "_apply_all": (self._all_optim_step, False)}
+        check_positive_int(cudagraph_warmup, "cudagraph_warmup")
+        capture = self.cudagraphs and torch.cuda.is_available()
+        if self.cudagraphs and not capture:
+            warnings.warn(f"{name or 'OffPolicyUpdater'}: cudagraphs=True without CUDA: the "
+                          "update steps run eagerly", UserWarning, stacklevel=2)
+        for attr, (fn, takes_batch) in steps.items():
+            fn = wrap(fn)
+            if capture:
+                fn = _graphed(fn, takes_batch=takes_batch, warmup=cudagraph_warmup)
+            setattr(self, attr, fn)
 
     def _critic_optim_step(self) -> None:
         self.critic_optim.step()
@@ -156,14 +192,16 @@ class OffPolicyUpdater(PartsState):
         as they were.
         """
         update_actor = self.num_updates % self.policy_delay == 0
-        self.critic_optim.zero_grad(set_to_none=True)
+        # A CUDA graph replays into the gradients' memory: zero it, never free it.
+        free = not self.cudagraphs
+        self.critic_optim.zero_grad(set_to_none=free)
         if update_actor:
-            self.actor_optim.zero_grad(set_to_none=True)
+            self.actor_optim.zero_grad(set_to_none=free)
         out = (self._full if update_actor else self._critic)(batch)
         values = {k: v.item() for k, v in out.items()}
         if not all(math.isfinite(v) for v in values.values()):
-            self.critic_optim.zero_grad(set_to_none=True)
-            self.actor_optim.zero_grad(set_to_none=True)
+            self.critic_optim.zero_grad(set_to_none=free)
+            self.actor_optim.zero_grad(set_to_none=free)
             raise FloatingPointError(
                 f"{self.name or 'loss'}: non-finite loss at update {self.num_updates}: "
                 + ", ".join(f"{k}={v:.4g}" for k, v in values.items())

@@ -130,6 +130,9 @@ class OffPolicyGoalCorrection(Transform):
             and the scores stay in float32. The choice among candidates can then differ from
             float32's where two candidates score within bfloat16's rounding of each other.
             Defaults to ``None`` (the actor's own dtype).
+        compile (bool): score with ``torch.compile(low_actor)`` (the same parameters): the
+            forward's bias and activation passes fused over its ``N x K x c`` rows. Defaults to
+            ``False``.
 
     Raises:
         ValueError: at construction for bad goal dims, bound shapes, empty boxes,
@@ -196,6 +199,7 @@ class OffPolicyGoalCorrection(Transform):
         correction_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
         autocast_dtype: torch.dtype | None = None,
+        compile: bool = False,
     ):
         if autocast_dtype is not None and not (isinstance(autocast_dtype, torch.dtype)
                                                and autocast_dtype.is_floating_point):
@@ -255,6 +259,8 @@ class OffPolicyGoalCorrection(Transform):
             )
         # By reference, outside nn.Module's registry: see the class docstring for why.
         self.__dict__["_low_actor"] = low_actor
+        self.compiled = bool(compile)
+        self.__dict__["_score_actor"] = torch.compile(low_actor) if compile else low_actor
 
         self.goal_dims = check_goal_dims(goal_dims)
         gdim = len(self.goal_dims)
@@ -415,7 +421,7 @@ class OffPolicyGoalCorrection(Transform):
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), torch.autocast(
                 seg_obs.device.type, dtype=self.autocast_dtype or seg_obs.dtype,
                 enabled=self.autocast_dtype is not None):
-            mu = self._low_actor(inputs).get(self.action_key)
+            mu = self._score_actor(inputs).get(self.action_key)
         mu = mu.to(seg_obs.dtype)
         if mu.shape != (n, k, c, act_dim):
             raise ValueError(
