@@ -11,11 +11,12 @@ the observation and the target), HIRO's low-level sizes (300-300 actor and twin 
 frames per batch into a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``, and 100 updates
 after each batch (one per frame). Its update is written as TorchRL's sota TD3 script writes it
 (critic loss, backward, step; every second update the actor loss, backward, step and the target
-update); ``compiled`` wraps that whole update in ``torch.compile``, as the script's
-``compile.compile=True`` does.
+update); ``compiled`` wraps that whole update in ``torch.compile`` and has the collector
+compile the policy (``compile_policy``), as the script's ``compile.compile=True`` does.
 
 The HIRO side is ``recipes/hiro_ant.py``'s own loop (``torchrl_hrl.training.train`` with the
-recipe's step: both levels' updates and the off-policy goal correction), eager or ``--compile``.
+recipe's step: both levels' updates and the off-policy goal correction), eager or ``--compile``
+(the updates, the correction's scoring forward and the collector's policy).
 
 Each measurement runs ``--warmup-frames`` untimed first (compilation happens there), then
 ``--frames`` timed. Prints frames/s of each and the ratio HIRO / TD3 per mode (the target is
@@ -67,6 +68,7 @@ class TD3Baseline:
         self.policy = TensorDictSequential(self.actor, AdditiveGaussianModule(spec, sigma_init=1.0, sigma_end=1.0))
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(200_000), batch_size=BATCH)
         self.updates = 0
+        self.compiled = compiled
         self._update = torch.compile(self.update) if compiled else self.update
 
     def update(self, batch, update_actor: bool):
@@ -85,7 +87,8 @@ class TD3Baseline:
     def run(self, frames: int) -> float:
         """Collect ``frames`` with one update per frame; frames/s."""
         collector = Collector(self.env_fn, self.policy, frames_per_batch=FRAMES_PER_BATCH,
-                              total_frames=frames, auto_register_policy_transforms=False)
+                              total_frames=frames, auto_register_policy_transforms=False,
+                              compile_policy={"warmup": 1} if self.compiled else None)
         t0 = time.perf_counter()
         for batch in collector:
             self.buffer.extend(batch.reshape(-1))
