@@ -89,6 +89,8 @@ class Config(RunConfig):
     """QPD: observations in each agent's window (the authors: 12)."""
     qpd_end: Literal["anchored", "origin", "last_step"] = "anchored"
     """QPD: where each episode's integration path ends (torchrl_hrl.objectives.qpd.QPDLoss)."""
+    qpd_terminal_at_end: bool = False
+    """QPD: no bootstrap past any episode end, the time limit's included (the authors' SMAC code)."""
     buffer_size: int = 50_000
     """Replay capacity (transitions)."""
     target_update_interval: int = 0
@@ -182,6 +184,7 @@ def make_agent(cfg: Config, env: EnvBase, device):
         length = cfg.max_cycles or EPISODE_LENGTH[cfg.env]
         return make_qpd(*specs, groups=groups, window=cfg.window, hidden_size=cfg.num_cells[0],
                         critic_cells=cfg.num_cells[0], gamma=cfg.gamma, end=cfg.qpd_end,
+                        terminal_at_episode_end=cfg.qpd_terminal_at_end,
                         agent_lr=cfg.lr,
                         critic_lr=cfg.lr, batch_size=cfg.episodes_per_update,
                         buffer_size=max(cfg.buffer_size // length, cfg.episodes_per_update),

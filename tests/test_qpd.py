@@ -128,7 +128,8 @@ def test_the_anchored_end_is_the_final_observation_with_no_action():
     with torch.no_grad():
         at_zero = critic(zeros)["state_action_value"].squeeze(-1)
     torch.testing.assert_close(origin.decompose(batch)["q_tot_end"][:, 0], at_zero)
-    assert at_zero.unique().numel() == 1, "the origin end point is the same for every episode"
+    # the same point for every episode (up to the rounding of a batched matmul's rows)
+    torch.testing.assert_close(at_zero, at_zero[:1].expand_as(at_zero))
     for other in ("origin", "last_step"):
         assert "loss_critic_end" not in qpd_loss(SPEAKER_LISTENER, end=other)(batch).keys()
     with pytest.raises(ValueError, match="end must be"):
@@ -190,11 +191,18 @@ def test_each_loss_reaches_only_its_network():
     assert all(p.grad is None for p in target)
 
 
-def test_critic_target_is_td0_with_greedy_next_actions():
+@pytest.mark.parametrize("flag", ["terminated", "done"])
+def test_critic_target_is_td0_with_greedy_next_actions(flag):
     """loss_critic = mean over valid steps of (Q_tot(x_t) - r - gamma (1 - term) Q'(x'_{t+1}))^2
-    with x'_{t+1} the next observations and each agent's argmax action there."""
+    with x'_{t+1} the next observations and each agent's argmax action there; with
+    ``set_keys(terminated="done")`` a time limit (done, not terminated) stops it too."""
     loss = qpd_loss(SPEAKER_LISTENER, gamma=0.9)
     batch = episodes(SPEAKER_LISTENER, 3, 5, seed=2)
+    if flag == "done":  # every episode end a time limit
+        batch["next", "done"] = batch["next", "terminated"].clone()
+        batch["next", "terminated"] = torch.zeros_like(batch["next", "done"])
+        bootstrapped = loss(batch)["loss_critic"].detach()
+        loss.set_keys(terminated="done")
     critic = make_qpd_critic({g: (n, o + a) for g, (n, o, a) in SPEAKER_LISTENER.items()},
                              num_cells=32)
     loss.critic_network_params.to_module(critic)
@@ -204,11 +212,13 @@ def test_critic_target_is_td0_with_greedy_next_actions():
         nxt[g, "action"] = torch.eye(a)[nxt[g, "action_value"].argmax(-1)]
     with torch.no_grad():
         q = critic(batch.clone())["state_action_value"]
-        y = batch["next", "reward"] + 0.9 * (~batch["next", "terminated"]) * critic(nxt)[
+        y = batch["next", "reward"] + 0.9 * (~batch["next", flag]) * critic(nxt)[
             "state_action_value"]
     mask = batch["collector", "mask"]
     expected = ((q - y).squeeze(-1)[mask] ** 2).mean()
     torch.testing.assert_close(loss(batch)["loss_critic"].detach(), expected)
+    if flag == "done":
+        assert not torch.isclose(bootstrapped, expected)
 
 
 def test_two_groups_of_different_sizes_train():

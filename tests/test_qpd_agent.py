@@ -315,3 +315,12 @@ def test_bad_frames_are_refused():
     with pytest.raises(ValueError, match=r"\[n_envs, T\]"):
         qpd.extend(good.unsqueeze(0))
     assert len(qpd.buffer) == 0 and not qpd.pending, "a refused batch must change nothing"
+
+
+def test_terminal_at_episode_end_reads_done_as_terminated():
+    spec = Composite(g=Composite(observation=Unbounded(shape=(2, 3)), shape=(2,)))
+    act = Composite(g=Composite(action=OneHot(4, shape=(2, 4)), shape=(2,)))
+    assert make_qpd(spec, act, groups=["g"]).loss.tensor_keys.terminated == "terminated"
+    qpd = make_qpd(spec, act, groups=["g"], terminal_at_episode_end=True)
+    assert qpd.loss.tensor_keys.terminated == "done"
+    assert ("next", "done") in qpd.loss.in_keys

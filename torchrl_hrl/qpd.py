@@ -360,6 +360,7 @@ def make_qpd(
     critic_cells: int = 64,
     gamma: float = 0.99,
     end: str = "anchored",
+    terminal_at_episode_end: bool = False,
     steps_per_segment: int = 8,
     method: str = "gausslegendre",
     agent_lr: float = 5e-4,
@@ -393,6 +394,13 @@ def make_qpd(
         end (str): where each episode's integration path ends, ``"anchored"`` (the authors'
             zero-valued end point) or ``"last_step"`` (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`). Defaults to ``"anchored"``.
+        terminal_at_episode_end (bool): the critic's TD target stops at every episode end, a
+            time limit's too (it reads ``("next", "done")`` as the terminated flag), as the
+            authors' code does on SMAC. With bootstrapping through a truncation, ``Q_tot`` at
+            the last step holds the whole discounted tail (about ``r / (1 - gamma)``), which the
+            path's last segment then hands to the last actions; without it, ``Q_tot`` is the
+            episode's own return to go and the anchored end's zero its true value. Defaults to
+            ``False``.
         steps_per_segment, method: the path integral's quadrature (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`; the authors use 5 ``"riemann_left"``
             steps). Default to ``8`` and ``"gausslegendre"``.
@@ -474,6 +482,8 @@ def make_qpd(
                              num_cells=check_positive_int(critic_cells, "critic_cells")).to(device)
     loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma, end=end,
                    steps_per_segment=steps_per_segment, method=method)
+    if terminal_at_episode_end:
+        loss.set_keys(terminated="done")
     storage = LazyTensorStorage(check_positive_int(buffer_size, "buffer_size"), device=device)
     buffer = TensorDictReplayBuffer(storage=storage,
                                     batch_size=check_positive_int(batch_size, "batch_size"))
