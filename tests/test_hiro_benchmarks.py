@@ -57,3 +57,17 @@ def test_hiro_collector_overhead_reports_the_three_ways_and_a_profile(capsys):
     assert "collector + HIRO.extend" in printed and "most own time" in printed
     with pytest.raises(SystemExit):
         overhead.main(["--frames", "0"])
+
+
+correction_speed = load_benchmark("goal_correction_speed")
+
+
+def test_goal_correction_speed_times_every_mode_on_the_same_candidates():
+    out = correction_speed.main(["--frames", "300", "--batches", "2", "--reps", "1",
+                                 "--extra", "--preset", "smoke"])
+    assert set(out) == {"float32", "compiled", "bfloat16"}
+    assert all(row["ms"] > 0 for row in out.values())
+    assert out["float32"]["agreement"] == 1.0  # the reference against itself: same draws
+    assert out["compiled"]["agreement"] > 0.9 and out["bfloat16"]["agreement"] > 0.9
+    with pytest.raises(SystemExit):
+        correction_speed.main(["--reps", "0"])
