@@ -78,7 +78,7 @@ def recipe_loop_fps(recipe, cfg, agent, frames: int, out: Path) -> float:
     run_cfg = dataclasses.replace(cfg, out=str(out), total_frames=frames, warmup_frames=0,
                                   eval_every=10**12, checkpoint_every=10**12)
     run = Run.start("hiro_throughput", run_cfg)
-    collector = recipe.make_collector(run_cfg, agent)
+    collector = recipe.make_collector(run_cfg, agent, device=cfg.device)
     t0 = time.perf_counter()
     step = agent.training_step(warmup_frames=0, low_updates_per_frame=cfg.low_updates_per_frame,
                                high_updates_per_segment=cfg.high_updates_per_segment)
@@ -102,6 +102,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     a = p.parse_args(argv)
     recipe = load_recipe("hiro_ant")
     cfg = recipe.parse_config(["--env", a.env, *(["--compile"] if a.compile else []), *a.extra])
+    if torch.device(cfg.device).type != "cpu":
+        p.error("the parts are timed on the CPU; on a GPU, time the loop with "
+                "benchmarks/hiro_vs_td3.py --device cuda")
     torch.manual_seed(0)
     info = recipe.task(cfg)
     agent = recipe.build_agent(cfg, info)

@@ -71,3 +71,8 @@ def test_goal_correction_speed_times_every_mode_on_the_same_candidates():
     assert out["compiled"]["agreement"] > 0.9 and out["bfloat16"]["agreement"] > 0.9
     with pytest.raises(SystemExit):
         correction_speed.main(["--reps", "0"])
+
+
+def test_hiro_throughput_refuses_a_gpu_device():
+    with pytest.raises(SystemExit):
+        throughput.main(["--extra", "--device", "meta"])
