@@ -89,6 +89,8 @@ class Config(RunConfig):
     """QPD: observations in each agent's window (the authors: 12)."""
     qpd_end: Literal["anchored", "origin", "last_step"] = "anchored"
     """QPD: where each episode's integration path ends (torchrl_hrl.objectives.qpd.QPDLoss)."""
+    qpd_horizon: int = 0
+    """QPD: the agents regress on this many segments of credit plus their own value there (0: the whole path, the paper)."""
     qpd_terminal_at_end: bool = False
     """QPD: no bootstrap past any episode end, the time limit's included (the authors' SMAC code)."""
     buffer_size: int = 50_000
@@ -124,6 +126,8 @@ def parse_config(argv: list[str]) -> Config:
     if cfg.target_update_interval < 0:
         raise SystemExit(f"error: --target-update-interval must be >= 0 (0: soft updates), got "
                          f"{cfg.target_update_interval}")
+    if cfg.qpd_horizon < 0:
+        raise SystemExit(f"error: --qpd-horizon must be >= 0 (0: the whole path), got {cfg.qpd_horizon}")
     if cfg.max_cycles < 0:
         raise SystemExit(f"error: --max-cycles must be >= 0 (0: the task's own), got {cfg.max_cycles}")
     if cfg.frames_per_batch % cfg.num_envs:
@@ -185,6 +189,7 @@ def make_agent(cfg: Config, env: EnvBase, device):
         return make_qpd(*specs, groups=groups, window=cfg.window, hidden_size=cfg.num_cells[0],
                         critic_cells=cfg.num_cells[0], gamma=cfg.gamma, end=cfg.qpd_end,
                         terminal_at_episode_end=cfg.qpd_terminal_at_end,
+                        horizon=cfg.qpd_horizon or None,
                         agent_lr=cfg.lr,
                         critic_lr=cfg.lr, batch_size=cfg.episodes_per_update,
                         buffer_size=max(cfg.buffer_size // length, cfg.episodes_per_update),

@@ -284,6 +284,37 @@ def test_anchored_credit_sums_to_q_tot_once_the_end_is_learned():
     assert gap() < 0.05, gap()
 
 
+@pytest.mark.parametrize("end", ["anchored", "last_step"])
+def test_a_horizon_regresses_each_agent_on_its_window_credit_plus_its_own_value_beyond(end):
+    """horizon n: target_i(t) = credit_i(t) - credit_i(t + n) + Q_i(o_{t+n}, a_{t+n}) where the
+    episode has a step t + n, the whole-path credit_i(t) where it has not."""
+    batch = episodes(SPEAKER_LISTENER, 4, 6, seed=7, lengths=[6, 2, 4, 5])
+    mask = batch["collector", "mask"]
+    full = qpd_loss(SPEAKER_LISTENER, 3, end=end)
+    credit = full.decompose(batch)
+    agents = agent_networks(SPEAKER_LISTENER, 3)
+    with torch.no_grad():
+        values = agents(batch.clone())
+    groups = list(SPEAKER_LISTENER)
+    chosen = torch.cat([(values[g, "action_value"] * batch[g, "action"]).sum(-1) for g in groups], -1)
+    whole = torch.cat([credit[g, "attributed_value"] for g in groups], -1)
+    for n in (1, 3, 6):
+        expected = whole.clone()
+        for t in range(6 - n):
+            on = mask[:, t + n].unsqueeze(-1)
+            expected[:, t] = torch.where(on, whole[:, t] - whole[:, t + n] + chosen[:, t + n],
+                                         whole[:, t])
+        per_step = ((chosen - expected) ** 2).mean(-1)
+        loss = qpd_loss(SPEAKER_LISTENER, 3, end=end, horizon=n)
+        torch.testing.assert_close(loss(batch)["loss_agents"].detach(),
+                                   per_step[mask].mean())
+    # a horizon past every episode's end is the paper's whole path
+    torch.testing.assert_close(qpd_loss(SPEAKER_LISTENER, 3, end=end, horizon=6)(batch)["loss_agents"],
+                               full(batch)["loss_agents"])
+    with pytest.raises(ValueError, match="horizon"):
+        qpd_loss(SPEAKER_LISTENER, horizon=0)
+
+
 def train_steps(seed: int, steps: int = 3) -> tuple[list, TensorDict]:
     loss = qpd_loss(SPEAKER_LISTENER, seed)
     updater = SoftUpdate(loss, eps=0.9)

@@ -63,6 +63,7 @@ def test_resume_continues_without_duplicated_rows(tmp_path):
     (["--frames-per-batch", "51"], "multiple of --num-envs"),
     (["--updates-per-batch", "0"], "--updates-per-batch must be >= 1"),
     (["--max-cycles", "-1"], "--max-cycles must be >= 0"),
+    (["--qpd-horizon", "-1"], "--qpd-horizon must be >= 0"),
     (["--eval-episodes", "0"], "--eval-episodes must be >= 1"),
 ])
 def test_bad_arguments_exit_with_one_line(tmp_path, args, message):
@@ -76,3 +77,12 @@ def test_unknown_method_or_task_is_refused(tmp_path, capsys):
         with pytest.raises(SystemExit):
             recipe.parse_config(["--preset", "smoke", flag, value])
         assert value in capsys.readouterr().err
+
+
+def test_qpd_flags_reach_the_loss():
+    cfg = recipe.parse_config(["--preset", "smoke", "--method", "qpd", "--qpd-horizon", "3",
+                               "--qpd-terminal-at-end"])
+    env = recipe.make_env(cfg)
+    loss = recipe.make_agent(cfg, env, "cpu").loss
+    assert loss.horizon == 3 and loss.tensor_keys.terminated == "done"
+    env.close()

@@ -361,6 +361,7 @@ def make_qpd(
     gamma: float = 0.99,
     end: str = "anchored",
     terminal_at_episode_end: bool = False,
+    horizon: int | None = None,
     steps_per_segment: int = 8,
     method: str = "gausslegendre",
     agent_lr: float = 5e-4,
@@ -401,6 +402,10 @@ def make_qpd(
             path's last segment then hands to the last actions; without it, ``Q_tot`` is the
             episode's own return to go and the anchored end's zero its true value. Defaults to
             ``False``.
+        horizon (int, optional): not in the paper: the agents regress on ``horizon`` segments
+            of credit plus their own value there (see
+            :class:`~torchrl_hrl.objectives.qpd.QPDLoss`); ``None``, the whole path. Defaults
+            to ``None``.
         steps_per_segment, method: the path integral's quadrature (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`; the authors use 5 ``"riemann_left"``
             steps). Default to ``8`` and ``"gausslegendre"``.
@@ -480,7 +485,7 @@ def make_qpd(
                       device=device) for g in groups])
     critic = make_qpd_critic({g: (n, obs + actions) for g, (n, obs, actions) in sizes.items()},
                              num_cells=check_positive_int(critic_cells, "critic_cells")).to(device)
-    loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma, end=end,
+    loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma, end=end, horizon=horizon,
                    steps_per_segment=steps_per_segment, method=method)
     if terminal_at_episode_end:
         loss.set_keys(terminated="done")

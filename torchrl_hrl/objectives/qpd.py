@@ -204,6 +204,14 @@ class QPDLoss(LossModule):
             (worst of 60 cases; 5 points: ``9e-4``). The authors use 5 steps of
             ``"riemann_left"``, a first-order rule: ``21%`` median error on the same cases.
         loss_function (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"``. Defaults to ``"l2"``.
+        horizon (int, optional): not in the paper. ``None`` (the paper): agent ``i``'s target is
+            its credit along the whole rest of the path. ``n``: its credit over the next ``n``
+            segments only, plus its own (detached) value ``Q_i(o_{t+n}, a_{t+n})`` of the action
+            it took there when the episode goes on that long, an ``n``-step bootstrap in place
+            of the path's far end. Over the agents the window's credit still sums to ``Q_tot(x_t)
+            - Q_tot(x_{t+n})`` (Theorem 1 on the window), and the bootstraps to the agents' own
+            estimate of ``Q_tot(x_{t+n})``; the target's variance no longer grows with the
+            episode's remaining length. Defaults to ``None``.
         max_rows_per_chunk (int, optional): memory cap of the path integral's batched pass.
 
     Attributes:
@@ -282,7 +290,7 @@ class QPDLoss(LossModule):
                  *, groups: Sequence[NestedKey], gamma: float = 0.99, end: str = "anchored",
                  steps_per_segment: int = 8,
                  method: str = "gausslegendre", loss_function: str = "l2",
-                 max_rows_per_chunk: int | None = None):
+                 horizon: int | None = None, max_rows_per_chunk: int | None = None):
         for name, net in (("agent_network", agent_network), ("critic_network", critic_network)):
             if not isinstance(net, TensorDictModuleBase):
                 raise TypeError(f"{name} must be a TensorDictModuleBase, got {type(net).__name__}")
@@ -311,6 +319,7 @@ class QPDLoss(LossModule):
         if max_rows_per_chunk is not None:
             check_positive_int(max_rows_per_chunk, "max_rows_per_chunk")
         self.max_rows_per_chunk = max_rows_per_chunk
+        self.horizon = None if horizon is None else check_positive_int(horizon, "horizon")
         self._critic_in = [unravel_key(k) for k in critic_network.in_keys]
         self._critic_out = [unravel_key(k) for k in critic_network.out_keys]
         self._agent_out = [unravel_key(k) for k in agent_network.out_keys]
@@ -440,6 +449,18 @@ class QPDLoss(LossModule):
             credit[g] = summed.flip(0).transpose(0, 1) * mask.unsqueeze(-1).to(seg.dtype)
         return credit
 
+    def _windowed(self, credit: torch.Tensor, chosen: torch.Tensor,
+                  mask: torch.Tensor) -> torch.Tensor:
+        """``horizon``'s targets ``[N, T, n]`` from the whole-path credit: the credit of the next
+        ``n`` segments (a difference of the whole-path sums) plus the detached chosen value
+        ``n`` steps on, where the episode has a step there."""
+        n = self.horizon
+        later = torch.zeros_like(credit)
+        later[:, :-n] = credit[:, n:]
+        boot = torch.zeros_like(credit)
+        boot[:, :-n] = chosen.detach()[:, n:] * mask[:, n:].unsqueeze(-1).to(chosen.dtype)
+        return credit - later + boot
+
     def _inputs(self, tensordict: TensorDictBase):
         """The mask, the agents' action values, the taken actions and the critic's features."""
         mask = self._episodes(tensordict)
@@ -518,8 +539,10 @@ class QPDLoss(LossModule):
         loss_critic = (distance_loss(q, target, self.loss_function).squeeze(-1) * valid).sum()
         chosen = torch.cat([(values[g] * actions[g].to(values[g].dtype)).sum(-1)
                             for g in self.groups], -1)  # [N, T, all agents]
-        loss_agents = distance_loss(chosen, torch.cat([credit[g] for g in self.groups], -1),
-                                    self.loss_function).mean(-1)
+        targets = torch.cat([credit[g] for g in self.groups], -1)
+        if self.horizon is not None:
+            targets = self._windowed(targets, chosen, mask)
+        loss_agents = distance_loss(chosen, targets, self.loss_function).mean(-1)
         return TensorDict(
             loss_critic=loss_critic / valid.sum(),
             loss_agents=(loss_agents * valid).sum() / valid.sum(), **out,
