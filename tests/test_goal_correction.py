@@ -15,6 +15,7 @@ from torchrl.data import Bounded, LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule
 
+from torchrl_hrl.objectives.off_policy_updater import compiled_graph_count
 from torchrl_hrl.transforms.goal_correction import OffPolicyGoalCorrection
 
 OBS_DIM, GOAL_DIMS, ACT_DIM = 3, [0, 1], 2
@@ -206,6 +207,12 @@ def test_the_compiled_correction_scores_as_the_eager_one_with_the_same_parameter
         actor.module.net[0].bias.add_(0.5)
     torch.testing.assert_close(compiled.score_candidates(td, candidates),
                                eager.score_candidates(td, candidates))
+    graphs = compiled_graph_count()
+    for seed in range(3):  # new batches of the same size: no recompilation
+        s0, g = _inputs(32, seed=10 + seed)
+        batch = _rollout(actor, s0, g, c=5)
+        compiled(batch)
+    assert compiled_graph_count() == graphs, "the compiled correction recompiled"
 
 
 def test_autocast_dtype_reaches_the_actor_and_is_checked():
