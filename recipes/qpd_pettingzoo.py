@@ -91,6 +91,8 @@ class Config(RunConfig):
     """QPD: where each episode's integration path ends (torchrl_hrl.objectives.qpd.QPDLoss)."""
     qpd_horizon: int = 0
     """QPD: the agents regress on this many segments of credit plus their own value there (0: the whole path, the paper)."""
+    qpd_critic_interactions: bool = False
+    """QPD: the critic's encoders also read each agent's action x observation products (not in the paper)."""
     qpd_terminal_at_end: bool = False
     """QPD: no bootstrap past any episode end, the time limit's included (the authors' SMAC code)."""
     buffer_size: int = 50_000
@@ -190,6 +192,7 @@ def make_agent(cfg: Config, env: EnvBase, device):
                         critic_cells=cfg.num_cells[0], gamma=cfg.gamma, end=cfg.qpd_end,
                         terminal_at_episode_end=cfg.qpd_terminal_at_end,
                         horizon=cfg.qpd_horizon or None,
+                        critic_interactions=cfg.qpd_critic_interactions,
                         agent_lr=cfg.lr,
                         critic_lr=cfg.lr, batch_size=cfg.episodes_per_update,
                         buffer_size=max(cfg.buffer_size // length, cfg.episodes_per_update),

@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.objectives import SoftUpdate
 
-from torchrl_hrl.objectives.qpd import ENDS, QPDLoss, make_qpd_critic
+from torchrl_hrl.objectives.qpd import ENDS, MultiChannelCritic, QPDLoss, make_qpd_critic
 
 # Most tests never move the target critic; TorchRL warns about that on every call.
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
@@ -65,9 +65,11 @@ def agent_networks(groups: dict, seed: int = 0) -> TensorDictSequential:
         for g, (_, obs, actions) in groups.items()])
 
 
-def qpd_loss(groups: dict, seed: int = 0, **kwargs) -> QPDLoss:
+def qpd_loss(groups: dict, seed: int = 0, interactions: bool = False, **kwargs) -> QPDLoss:
     torch.manual_seed(seed)
-    critic = make_qpd_critic({g: (n, obs + a) for g, (n, obs, a) in groups.items()}, num_cells=32)
+    critic = make_qpd_critic({g: (n, obs + a) for g, (n, obs, a) in groups.items()}, num_cells=32,
+                             interaction_actions={g: a for g, (_, _, a) in groups.items()}
+                             if interactions else None)
     return QPDLoss(agent_networks(groups, seed), critic, groups=list(groups), **kwargs)
 
 
@@ -86,12 +88,14 @@ group_sizes = st.tuples(st.integers(1, 3), st.integers(1, 4), st.integers(2, 4))
 
 @settings(max_examples=60)
 @given(sizes=st.lists(group_sizes, min_size=1, max_size=3), n=st.integers(1, 3),
-       t=st.integers(2, 8), seed=st.integers(0, 2**16), end=st.sampled_from(ENDS))
-def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed, end):
+       t=st.integers(2, 8), seed=st.integers(0, 2**16), end=st.sampled_from(ENDS),
+       interactions=st.booleans())
+def test_attributions_sum_to_the_q_tot_difference(sizes, n, t, seed, end, interactions):
     """Theorem 1 at the default quadrature (8 Gauss-Legendre points a segment): the agents'
-    Q_i(t) sum to Q_tot(x_t) - Q_tot(x_E) within 1e-3 relative; padded steps get nothing."""
+    Q_i(t) sum to Q_tot(x_t) - Q_tot(x_E) within 1e-3 relative; padded steps get nothing.
+    The same with the critic's action x observation products."""
     groups = {f"group{i}": s for i, s in enumerate(sizes)}
-    loss = qpd_loss(groups, seed, end=end)
+    loss = qpd_loss(groups, seed, interactions=interactions, end=end)
     batch = episodes(groups, n, t, seed)
     error, out = decomposition_gap(loss, batch)
     assert error < 1e-3
@@ -432,3 +436,32 @@ def test_critic_channels_ignore_the_agents_order_and_check_shapes():
     wrong["agents"] = batch["agents"][..., :2]
     with pytest.raises(ValueError, match="3 agents"):
         critic(wrong)
+
+
+def test_interaction_inputs_give_each_action_its_own_observation_weights():
+    """With interaction_actions, moving from one action to another changes the encoder's input
+    by the observation copied into the two actions' slots; bad settings are refused."""
+    critic = MultiChannelCritic({"g": (2, 3 + 4)}, num_cells=8, interaction_actions={"g": 4})
+    assert critic.encoders[0].in_features == 7 + 4 * 3
+    obs = torch.randn(5, 2, 3)
+    a = torch.eye(4)[torch.randint(4, (5, 2))]
+    out = critic(obs, a)
+    assert out.shape == (5, 1)
+    plain = MultiChannelCritic({"g": (2, 7)}, num_cells=8)
+    with torch.no_grad():  # the same first-layer weights on [o, a], zero on the products
+        plain.encoders[0].weight.copy_(critic.encoders[0].weight[:, :7])
+        for name in ("bias",):
+            getattr(plain.encoders[0], name).copy_(getattr(critic.encoders[0], name))
+        plain.channels.load_state_dict(critic.channels.state_dict())
+        plain.head.load_state_dict(critic.head.state_dict())
+        critic.encoders[0].weight[:, 7:] = 0
+    torch.testing.assert_close(critic(obs, a), plain(obs, a))
+    with torch.no_grad():
+        critic.encoders[0].weight[:, 7:] = 1.0
+    assert not torch.allclose(critic(obs, a), plain(obs, a))
+    for bad, match in [({"h": 4}, "not in groups"), ({"g": 7}, "number of actions"),
+                       ({"g": True}, "number of actions")]:
+        with pytest.raises(ValueError, match=match):
+            MultiChannelCritic({"g": (2, 7)}, interaction_actions=bad)
+    with pytest.raises(ValueError, match="interactions of 4 actions"):
+        critic(torch.randn(5, 2, 4), torch.eye(3)[torch.randint(3, (5, 2))])

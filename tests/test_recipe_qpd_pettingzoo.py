@@ -81,8 +81,9 @@ def test_unknown_method_or_task_is_refused(tmp_path, capsys):
 
 def test_qpd_flags_reach_the_loss():
     cfg = recipe.parse_config(["--preset", "smoke", "--method", "qpd", "--qpd-horizon", "3",
-                               "--qpd-terminal-at-end"])
+                               "--qpd-terminal-at-end", "--qpd-critic-interactions"])
     env = recipe.make_env(cfg)
     loss = recipe.make_agent(cfg, env, "cpu").loss
     assert loss.horizon == 3 and loss.tensor_keys.terminated == "done"
+    assert all(a > 0 for a in loss.critic_network.module.interactions)
     env.close()

@@ -362,6 +362,7 @@ def make_qpd(
     end: str = "anchored",
     terminal_at_episode_end: bool = False,
     horizon: int | None = None,
+    critic_interactions: bool = False,
     steps_per_segment: int = 8,
     method: str = "gausslegendre",
     agent_lr: float = 5e-4,
@@ -406,6 +407,9 @@ def make_qpd(
             of credit plus their own value there (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`); ``None``, the whole path. Defaults
             to ``None``.
+        critic_interactions (bool): not in the paper: every channel's encoder also reads the
+            products ``a_i ⊗ o_i`` (:class:`~torchrl_hrl.objectives.qpd.MultiChannelCritic`'s
+            ``interaction_actions``). Defaults to ``False``.
         steps_per_segment, method: the path integral's quadrature (see
             :class:`~torchrl_hrl.objectives.qpd.QPDLoss`; the authors use 5 ``"riemann_left"``
             steps). Default to ``8`` and ``"gausslegendre"``.
@@ -483,8 +487,11 @@ def make_qpd(
     explore = TensorDictSequential(*[
         EGreedyModule(specs[g], eps_init, eps_end, anneal_frames, action_key=(g, "action"),
                       device=device) for g in groups])
-    critic = make_qpd_critic({g: (n, obs + actions) for g, (n, obs, actions) in sizes.items()},
-                             num_cells=check_positive_int(critic_cells, "critic_cells")).to(device)
+    critic = make_qpd_critic(
+        {g: (n, obs + actions) for g, (n, obs, actions) in sizes.items()},
+        num_cells=check_positive_int(critic_cells, "critic_cells"),
+        interaction_actions={g: a for g, (_, _, a) in sizes.items()} if critic_interactions else None,
+    ).to(device)
     loss = QPDLoss(agent_network, critic, groups=groups, gamma=gamma, end=end, horizon=horizon,
                    steps_per_segment=steps_per_segment, method=method)
     if terminal_at_episode_end:

@@ -69,13 +69,23 @@ class MultiChannelCritic(nn.Module):
         activation_class (type, optional): the nonlinearity. Defaults to ``nn.Tanh``: a smooth
             critic makes the path integrals converge fast under Gauss-Legendre quadrature (a
             ReLU kink on a segment makes the error decay only like ``1 / steps``).
+        interaction_actions (mapping, optional): not in the paper. Group name -> its number of
+            actions ``A``, for the groups whose encoder also reads the products ``a_i ⊗ o_i``
+            (the observation copied into the slot of the action taken, ``A x obs`` more
+            inputs): each action then has its own first-layer weights on the observation, so
+            how good an action is may depend on the observation at first order, as with a
+            DQN's one output per action, where the plain ``[o_i, a_i]`` input leaves that
+            interaction to the nonlinearity. Computed inside the network, so the attribution
+            still falls on ``o_i`` and ``a_i``; bilinear along a path segment, so the quadrature
+            stays exact to the same order. Defaults to ``None`` (the plain input everywhere).
 
     The forward takes ``observation, action`` of each group in ``groups``' order, each
     ``[*B, n_agents, *]``, and returns ``[*B, 1]``.
     """
 
     def __init__(self, groups: Mapping[str, tuple[int, int]], *, num_cells: int = 64,
-                 activation_class: type[nn.Module] = nn.Tanh):
+                 activation_class: type[nn.Module] = nn.Tanh,
+                 interaction_actions: Mapping[str, int] | None = None):
         super().__init__()
         if not isinstance(groups, Mapping) or not groups:
             raise ValueError(f"groups must be a non-empty mapping name -> (n_agents, feature_dim), "
@@ -88,8 +98,22 @@ class MultiChannelCritic(nn.Module):
                 raise ValueError(f"groups[{name!r}] must be (n_agents >= 1, feature_dim >= 2), "
                                  f"got {size!r}")
             self.sizes.append(tuple(size))
+        interaction_actions = dict(interaction_actions or {})
+        unknown = [g for g in interaction_actions if g not in groups]
+        if unknown:
+            raise ValueError(f"interaction_actions names groups {unknown} that are not in groups "
+                             f"{self.names}")
+        # per group: its number of actions when it reads the interactions, else 0
+        self.interactions = []
+        for name, (_, f) in zip(self.names, self.sizes, strict=True):
+            a = interaction_actions.get(name, 0)
+            if a and (isinstance(a, bool) or not isinstance(a, int) or not 1 <= a < f):
+                raise ValueError(f"interaction_actions[{name!r}] must be the group's number of "
+                                 f"actions, an int in [1, {f - 1}], got {a!r}")
+            self.interactions.append(a)
         width = check_positive_int(num_cells, "num_cells")
-        self.encoders = nn.ModuleList(nn.Linear(f, width) for _, f in self.sizes)
+        self.encoders = nn.ModuleList(nn.Linear(f + a * (f - a), width)
+                                      for (_, f), a in zip(self.sizes, self.interactions, strict=True))
         self.channels = nn.ModuleList(nn.Linear(width, width) for _ in self.sizes)
         self.head = nn.Linear(width * len(self.sizes), 1)
         self.activation = activation_class()
@@ -105,6 +129,12 @@ class MultiChannelCritic(nn.Module):
             if tuple(x.shape[-2:]) != (n, f):
                 raise ValueError(f"group {self.names[g]!r} expects [*B, {n} agents, {f} features] "
                                  f"(observation + one-hot action), got {tuple(x.shape)}")
+            if self.interactions[g]:
+                if action.shape[-1] != self.interactions[g]:
+                    raise ValueError(f"group {self.names[g]!r} reads the interactions of "
+                                     f"{self.interactions[g]} actions, got {action.shape[-1]}")
+                products = action.to(obs.dtype).unsqueeze(-1) * obs.unsqueeze(-2)
+                x = torch.cat([x, products.flatten(-2)], -1)
             encoded = self.activation(self.encoders[g](x)).mean(-2)
             hidden.append(self.activation(self.channels[g](encoded)))
         return self.head(torch.cat(hidden, -1))
@@ -112,6 +142,7 @@ class MultiChannelCritic(nn.Module):
 
 def make_qpd_critic(groups: Mapping[str, tuple[int, int]], *, num_cells: int = 64,
                     activation_class: type[nn.Module] = nn.Tanh,
+                    interaction_actions: Mapping[str, int] | None = None,
                     observation_key: NestedKey = "observation", action_key: NestedKey = "action",
                     out_key: NestedKey = "state_action_value") -> TensorDictModule:
     """QPD's multi-channel critic as a TensorDictModule (see :class:`MultiChannelCritic`).
@@ -123,6 +154,8 @@ def make_qpd_critic(groups: Mapping[str, tuple[int, int]], *, num_cells: int = 6
     Keyword Args:
         num_cells (int, optional): hidden width. Defaults to ``64``.
         activation_class (type, optional): nonlinearity. Defaults to ``nn.Tanh``.
+        interaction_actions (mapping, optional): the groups whose encoders also read ``a_i ⊗
+            o_i``, with their numbers of actions (see :class:`MultiChannelCritic`).
         observation_key, action_key (NestedKey, optional): each agent's entries inside its group:
             the critic reads ``(group, observation_key)`` ``[*B, n, obs]`` and ``(group,
             action_key)`` (one-hot) ``[*B, n, A]``. Default ``"observation"``, ``"action"``.
@@ -142,7 +175,8 @@ def make_qpd_critic(groups: Mapping[str, tuple[int, int]], *, num_cells: int = 6
         >>> critic(td)["state_action_value"].shape
         torch.Size([2, 1])
     """
-    net = MultiChannelCritic(groups, num_cells=num_cells, activation_class=activation_class)
+    net = MultiChannelCritic(groups, num_cells=num_cells, activation_class=activation_class,
+                             interaction_actions=interaction_actions)
     in_keys = [_in_group(g, k) for g in groups for k in (observation_key, action_key)]
     return TensorDictModule(net, in_keys=in_keys, out_keys=[check_key(out_key, "out_key")])
 
