@@ -9,7 +9,8 @@ Every (env, method, seed) is one run of ``recipes/ig_credit.py --preset paper`` 
 k = 20, 4 envs, one whole 1,000-step episode per env and batch; ``--total-frames F``, then
 ``--extra`` flags) in ``<out>/<env>/<method>/seed<k>``, seed-major, ``--jobs`` at a time.
 Resumable: a run with a summary.json is kept, a cut run continues from its checkpoint with
-``--resume``, one cut before its first checkpoint starts over.
+``--resume``, one cut before its first checkpoint starts over; ``--report-only`` starts nothing
+and reports the runs that finished.
 
 Prints and writes ``<out>/results.md``: per env and method the final deterministic evaluation
 return (undelayed) of every seed, mean ± std, wall seconds per run, and the ratio of the means
@@ -33,6 +34,7 @@ from study_util import (
     mean_std,
     plot_mean_curves,
     run_missing,
+    runs_head,
     save_figure,
 )
 
@@ -62,6 +64,8 @@ def table(results: list[dict], envs: list[str], methods: list[str]) -> str:
         means = {}
         for method in methods:
             rows = [r for r in results if r["env"] == env and r["method"] == method]
+            if not rows:
+                continue
             finals = [r["return"] for r in rows]
             means[method] = statistics.mean(finals)
             lines.append(f"| delayed {env} | {method} | {len(rows)} | "
@@ -90,16 +94,20 @@ def main(argv: list[str]) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(e, m, s) for s in range(args.seeds) for e in args.envs for m in args.methods]
-    run_missing([(run_folder(out, e, m, s), command(run_folder(out, e, m, s), e, m, s, args.frames,
-                                                     args.extra)) for e, m, s in runs], args.jobs)
+    done = run_missing([(run_folder(out, e, m, s), command(run_folder(out, e, m, s), e, m, s,
+                                                            args.frames, args.extra))
+                        for e, m, s in runs], args.jobs, report_only=args.report_only)
     results = []
     for env, method, seed in runs:
+        if run_folder(out, env, method, seed) not in done:
+            continue
         summary = json.loads((run_folder(out, env, method, seed) / "summary.json").read_text())
         results.append({"env": env, "method": method, "seed": seed,
                         "return": summary["eval/return"], "frames": summary["frames"],
                         "wall_seconds": summary["wall_seconds"]})
     text = table(results, args.envs, args.methods)
-    head = f"final deterministic evaluation return at {args.frames:,} frames"
+    head = runs_head(f"final deterministic evaluation return at {args.frames:,} frames",
+                     len(results), len(runs))
     print(f"{head}:\n{text}")
     (out / "results.md").write_text(f"{head}\n\n{text}\n")
     report = {"runs": results, "frames": args.frames, "seeds": args.seeds, "extra": args.extra}

@@ -8,7 +8,8 @@
 Every (method, seed) is one run of ``recipes/igasil_pettingzoo.py --env predator_prey`` (its
 predator-prey defaults, ``--total-frames F``, then ``--extra`` flags) in ``<out>/<method>/seed<k>``,
 ``--jobs`` at a time in their own processes. Resumable: a run whose summary.json exists is not run
-again, and a cut run (a checkpoint without a summary) continues with ``--resume``.
+again, and a cut run (a checkpoint without a summary) continues with ``--resume``;
+``--report-only`` starts nothing and reports the runs that finished.
 
 The final evaluation is a fresh one of each run's saved policy (``recipes/evaluate.py RUN
 --episodes N``, ``--final-episodes`` 100 by default, kept in the run's evaluation.json): the
@@ -39,6 +40,7 @@ from study_util import (
     mean_std,
     plot_mean_curves,
     run_missing,
+    runs_head,
     save_figure,
 )
 
@@ -66,6 +68,8 @@ def table(results: list[dict], methods: list[str]) -> str:
     lines = ["| method | seeds | " + " | ".join(KEYS.values()) + " |", "|---" * (len(KEYS) + 2) + "|"]
     for method in methods:
         rows = [r for r in results if r["method"] == method]
+        if not rows:
+            continue
         cells = [mean_std([r[key] for r in rows], ".2f") for key in KEYS]
         lines.append(f"| {method} | {len(rows)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -97,18 +101,21 @@ def main(argv: list[str]) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     # Seed-major: a study cut short still compares the methods on the seeds it finished.
     runs = [(m, s) for s in range(args.seeds) for m in args.methods]
-    run_missing([(run_folder(out, m, s), command(run_folder(out, m, s), m, s, args.frames,
-                                                  args.extra)) for m, s in runs], args.jobs)
+    done = run_missing([(run_folder(out, m, s), command(run_folder(out, m, s), m, s, args.frames,
+                                                         args.extra)) for m, s in runs],
+                       args.jobs, report_only=args.report_only)
     results = []
     for method, seed in runs:
         folder = run_folder(out, method, seed)
+        if folder not in done:
+            continue
         summary = json.loads((folder / "summary.json").read_text())
         final = final_evaluation(folder, args.final_episodes)
         results.append({"method": method, "seed": seed, **{key: final[key] for key in KEYS},
                         "frames": summary["frames"], "wall_seconds": summary["wall_seconds"]})
     text = table(results, args.methods)
-    head = (f"final greedy evaluation ({args.final_episodes} episodes a run) at {args.frames} "
-            f"frames, mean ± std over {args.seeds} seeds")
+    head = runs_head(f"final greedy evaluation ({args.final_episodes} episodes a run) at "
+                     f"{args.frames} frames, mean ± std over seeds", len(results), len(runs))
     print(f"{head}:\n{text}")
     (out / "results.md").write_text(f"{head}\n\n{text}\n")
     report = {"runs": results, "frames": args.frames, "seeds": args.seeds, "extra": args.extra,

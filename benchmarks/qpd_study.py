@@ -4,11 +4,14 @@
         --out runs/qpd_study
     python benchmarks/qpd_study.py --envs spread --methods qmix vdn --seeds 3 --frames 2000 \\
         --out /tmp/qpd_tiny --extra --preset smoke             # a tiny check of the plumbing
+    python benchmarks/qpd_study.py --out runs/qpd_study --report-only   # the table so far
 
 Every (task, method, seed) is one run of ``recipes/qpd_pettingzoo.py`` (its default preset,
 ``--total-frames F``, then ``--extra`` flags) in ``<out>/<task>/<method>/seed<k>``, ``--jobs`` at
 a time in their own processes. The study is resumable: a run whose summary.json exists is not
 run again, and a cut run (a checkpoint without a summary) continues with ``--resume``.
+``--report-only`` starts nothing and reports the runs that finished (safe while another process
+runs the rest).
 
 The final return of a run is a fresh evaluation of its saved policy on ``--final-episodes`` (100)
 greedy episodes (``recipes/evaluate.py RUN --episodes N``, kept in the run's evaluation.json): the
@@ -43,6 +46,7 @@ from study_util import (
     mean_std,
     plot_mean_curves,
     run_missing,
+    runs_head,
     save_figure,
 )
 
@@ -141,11 +145,14 @@ def main(argv: list[str]) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(t, m, s) for t in args.envs for m in args.methods for s in range(args.seeds)]
-    run_missing([(run_folder(out, t, m, s), command(run_folder(out, t, m, s), t, m, s, args.frames,
-                                                     args.extra)) for t, m, s in runs], args.jobs)
+    done = run_missing([(run_folder(out, t, m, s), command(run_folder(out, t, m, s), t, m, s,
+                                                            args.frames, args.extra))
+                        for t, m, s in runs], args.jobs, report_only=args.report_only)
     results = []
     for task, method, seed in runs:
         folder = run_folder(out, task, method, seed)
+        if folder not in done:
+            continue
         summary = json.loads((folder / "summary.json").read_text())
         results.append({"task": task, "method": method, "seed": seed,
                         "return": final_evaluation(folder, args.final_episodes)[KEY],
@@ -153,8 +160,9 @@ def main(argv: list[str]) -> dict:
                         "wall_seconds": summary["wall_seconds"]})
     references = {t: reference_returns(t, args.final_episodes) for t in args.envs}
     text = table(results, args.envs, args.methods, references)
-    head = (f"final greedy team return ({args.final_episodes} episodes a run) at {args.frames} "
-            f"frames, mean ± std over {args.seeds} seeds (each seed's in brackets)")
+    head = runs_head(f"final greedy team return ({args.final_episodes} episodes a run) at "
+                     f"{args.frames} frames, mean ± std over seeds (each seed's in brackets)",
+                     len(results), len(runs))
     print(f"{head}:\n{text}")
     (out / "results.md").write_text(f"{head}\n\n{text}\n")
     report = {"runs": results, "frames": args.frames, "seeds": args.seeds, "extra": args.extra,

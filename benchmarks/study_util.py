@@ -76,6 +76,8 @@ def add_study_flags(p: argparse.ArgumentParser, *, seeds: int, frames: int, out:
     p.add_argument("--frames", type=int, default=frames)
     p.add_argument("--out", default=out)
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (one torch thread each)")
+    p.add_argument("--report-only", action="store_true",
+                   help="build the table and plots from the runs that finished; start none")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
                    help=f"flags passed on to every run, e.g. --extra {extra_example}")
 
@@ -93,16 +95,32 @@ def clear_unresumable(path: Path) -> None:
         shutil.rmtree(path)
 
 
-def run_missing(runs: list[tuple[Path, list[str]]], jobs: int) -> None:
-    """Runs each ``(folder, command)`` whose folder holds no summary.json yet (its log in the
-    folder), ``jobs`` at a time; finished runs are kept as they are, and an unfinished one
-    without a checkpoint starts over."""
-    todo = [(folder / "log.txt", cmd) for folder, cmd in runs
-            if not (folder / "summary.json").exists()]
-    for log, _ in todo:
-        clear_unresumable(log.parent)
-    print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
-    run_commands(todo, jobs)
+def finished(folder: Path) -> bool:
+    """Whether the run in ``folder`` ran to its end (the recipes write summary.json last)."""
+    return (folder / "summary.json").exists()
+
+
+def run_missing(runs: list[tuple[Path, list[str]]], jobs: int, *,
+                report_only: bool = False) -> set[Path]:
+    """Runs each ``(folder, command)`` whose run has not finished (its log in the folder),
+    ``jobs`` at a time; finished runs are kept as they are, and an unfinished one without a
+    checkpoint starts over. With ``report_only`` nothing starts (the unfinished runs may be
+    running elsewhere). Returns the folders of the finished runs."""
+    todo = [(folder / "log.txt", cmd) for folder, cmd in runs if not finished(folder)]
+    if report_only:
+        print(f"{len(runs) - len(todo)} of {len(runs)} runs finished; --report-only: "
+              f"reporting those, starting none")
+    else:
+        for log, _ in todo:
+            clear_unresumable(log.parent)
+        print(f"{len(runs) - len(todo)} of {len(runs)} runs finished already; running {len(todo)}")
+        run_commands(todo, jobs)
+    return {folder for folder, _ in runs if finished(folder)}
+
+
+def runs_head(head: str, done: int, total: int) -> str:
+    """A table's heading, saying so when only ``done`` of its ``total`` runs are in it."""
+    return head if done == total else f"{head}; {done} of {total} runs finished, only those here"
 
 
 def mean_std(xs: list[float], fmt: str = ".3f") -> str:
@@ -138,8 +156,12 @@ def mean_curve(runs: list[Path], key: str) -> tuple[list[float], list[float], li
 
 
 def plot_mean_curves(ax, runs: dict[str, list[Path]], key: str) -> None:
-    """One line per method (the mean of ``key`` over its runs) in a band of ± one std."""
+    """One line per method (the mean of ``key`` over its finished runs) in a band of ± one std;
+    a method with no finished run draws nothing (its colour stays its own)."""
     for k, (method, folders) in enumerate(runs.items()):
+        folders = [f for f in folders if finished(f)]
+        if not folders:
+            continue
         frames, mean, std = mean_curve(folders, key)
         ax.plot(frames, mean, label=f"{method} ({len(folders)} seeds)", color=f"C{k}",
                 linestyle=LINE_STYLES[k % len(LINE_STYLES)], marker="o", markersize=3)

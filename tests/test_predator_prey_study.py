@@ -34,6 +34,10 @@ def test_the_study_runs_every_method_and_seed_and_reports_them(tmp_path):
     stamps = summary.stat().st_mtime_ns, final.stat().st_mtime_ns
     assert study.main(argv)["runs"] == report["runs"]
     assert (summary.stat().st_mtime_ns, final.stat().st_mtime_ns) == stamps
+    # --report-only starts none of the missing seeds and reports the finished ones.
+    partial = study.main(["--report-only", "--seeds", "2", *argv[2:]])
+    assert partial["runs"] == report["runs"] and not (out / "igasil" / "seed1").exists()
+    assert "2 of 4 runs finished" in (out / "results.md").read_text()
 
 
 @pytest.mark.parametrize("argv", [["--methods", "qmix"], ["--seeds", "0"], ["--frames", "0"],

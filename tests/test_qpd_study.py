@@ -28,6 +28,12 @@ def test_the_study_runs_every_task_method_and_seed_and_reports_them(tmp_path):
     assert "| *standing still* |" in (out / "results.md").read_text()
     assert study.reference_returns("spread", 3) == report["references"]["spread"]  # reproducible
     assert (out / "spread.png").stat().st_size > 0
+    # --report-only starts nothing: an unfinished method shows "-", the heading says how many ran.
+    partial = study.main(["--envs", "spread", "--methods", "vdn", "qpd", "iql", "--seeds", "1",
+                          "--final-episodes", "3", "--out", str(out), "--report-only"])
+    assert partial["runs"] == report["runs"] and not (out / "spread" / "iql").exists()
+    text = (out / "results.md").read_text()
+    assert "| iql | - |" in text and "2 of 3 runs finished" in text
 
 
 @pytest.mark.parametrize("argv", [["--methods", "maddpg"], ["--envs", "pong"], ["--jobs", "0"],
