@@ -68,9 +68,7 @@ def table(results: list[dict], methods: list[str]) -> str:
     lines = ["| method | seeds | " + " | ".join(KEYS.values()) + " |", "|---" * (len(KEYS) + 2) + "|"]
     for method in methods:
         rows = [r for r in results if r["method"] == method]
-        if not rows:
-            continue
-        cells = [mean_std([r[key] for r in rows], ".2f") for key in KEYS]
+        cells = [mean_std([r[key] for r in rows], ".2f") if rows else "-" for key in KEYS]
         lines.append(f"| {method} | {len(rows)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

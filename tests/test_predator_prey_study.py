@@ -38,6 +38,10 @@ def test_the_study_runs_every_method_and_seed_and_reports_them(tmp_path):
     partial = study.main(["--report-only", "--seeds", "2", *argv[2:]])
     assert partial["runs"] == report["runs"] and not (out / "igasil" / "seed1").exists()
     assert "2 of 4 runs finished" in (out / "results.md").read_text()
+    # A method with no finished run keeps its row, with nothing in it.
+    study.main(["--report-only", "--methods", "igasil", "maddpg", *argv[:-3]])
+    text = (out / "results.md").read_text()
+    assert "| maddpg | 0 | - | - | - |" in text and "1 of 2 runs finished" in text
 
 
 @pytest.mark.parametrize("argv", [["--methods", "qmix"], ["--seeds", "0"], ["--frames", "0"],
