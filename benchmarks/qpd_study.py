@@ -19,9 +19,11 @@ recipe's own last evaluation reads 10, which on speaker-listener differ from 100
 against −19.5 for one QMIX run).
 
 Prints and writes ``<out>/results.md`` (mean ± std over seeds of the final return per method and
-task, and every seed's, under the returns of two policies that learn nothing: uniform random
-actions, and on the mpe2 tasks every agent standing still; on spread standing still beats
-random), ``<out>/results.json`` (every run's final return, its recipe's own last
+task, and every seed's, under the returns of policies that learn nothing: uniform random
+actions, and on the mpe2 tasks every agent standing still (on spread standing still beats
+random); on speaker-listener also two scripted listeners, one that ignores the message and
+parks at the landmarks' centroid and one told the target, the levels without and with
+communication), ``<out>/results.json`` (every run's final return, its recipe's own last
 ``eval/return``, frames, wall seconds) and ``<out>/<task>.png`` (each method's mean evaluation
 curve over seeds, a band of ± one std).
 """
@@ -74,6 +76,41 @@ class SpecPolicy:
         return tensordict.update(self.spec.rand() if self.random else self.first)
 
 
+class ScriptedListener:
+    """Speaker-listener without learning: the speaker sends message 0, the listener steers to a
+    point with mpe2's discrete moves (1/2: -x/+x, 3/4: -y/+y, 0: none), damping its velocity.
+
+    ``informed=False`` steers to the centroid of the three landmarks, the place nearest them on
+    average: what a listener can do when the message says nothing. ``informed=True`` steers to
+    the target landmark (read from the speaker's observation, the target's colour): what a
+    speaker that names every target allows."""
+
+    #: The listener's observation: its velocity, then the three landmarks' positions relative to
+    #: it (mpe2's simple_speaker_listener), then the message.
+    VELOCITY, LANDMARKS = slice(0, 2), slice(2, 8)
+    DAMPING, TOLERANCE = 0.3, 0.05
+
+    def __init__(self, action_spec, *, informed: bool):
+        self.spec, self.informed = action_spec, informed
+
+    def __call__(self, tensordict):
+        listener = tensordict.get(("listener", "observation"))[..., 0, :]
+        landmarks = listener[..., self.LANDMARKS].unflatten(-1, (3, 2))
+        if self.informed:
+            target = tensordict.get(("speaker", "observation"))[..., 0, :].argmax(-1)
+            point = landmarks.gather(-2, target[..., None, None].expand(*target.shape, 1, 2))[..., 0, :]
+        else:
+            point = landmarks.mean(-2)
+        offset = point - self.DAMPING * listener[..., self.VELOCITY]
+        axis = offset.abs().argmax(-1)
+        positive = offset.gather(-1, axis[..., None])[..., 0] > 0
+        move = torch.where(offset.abs().amax(-1) < self.TOLERANCE, 0, 1 + 2 * axis + positive.long())
+        actions = self.spec.zero()
+        actions.get(("speaker", "action"))[..., 0, 0] = 1
+        actions.get(("listener", "action"))[..., 0, :].scatter_(-1, move[..., None], 1)
+        return tensordict.update(actions)
+
+
 def reference_returns(task: str, episodes: int) -> dict[str, float]:
     """Mean team return of the reference policies on the evaluation env of seed 0 (the recipe's
     own evaluation episodes); the random actions from a fixed seed, the caller's RNG untouched."""
@@ -81,9 +118,11 @@ def reference_returns(task: str, episodes: int) -> dict[str, float]:
     probe = recipe.make_env(cfg, num_envs=1)
     spec = probe.full_action_spec
     probe.close()
-    policies = {"uniform random": SpecPolicy(spec, random=True)}
-    if task in STANDING_STILL:
-        policies["standing still"] = SpecPolicy(spec, random=False)
+    policies = {"standing still": SpecPolicy(spec, random=False)} if task in STANDING_STILL else {}
+    policies["uniform random"] = SpecPolicy(spec, random=True)
+    if task == "speaker_listener":
+        policies["listener to the landmarks' centroid"] = ScriptedListener(spec, informed=False)
+        policies["listener told the target"] = ScriptedListener(spec, informed=True)
     with torch.random.fork_rng():
         torch.manual_seed(0)
         return {name: recipe.evaluate(SimpleNamespace(policy=policy), cfg)[KEY]
@@ -121,7 +160,8 @@ def table(results: list[dict], tasks: list[str], methods: list[str],
             seeds = ", ".join(f"{x:.1f}" for x in finals)
             cells.append(f"{mean_std(finals, '.2f')} ({seeds})" if finals else "-")
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
-    for name in ("standing still", "uniform random"):
+    names = dict.fromkeys(name for task in tasks for name in references[task])
+    for name in names:
         cells = [f"{references[t][name]:.2f}" if name in references[t] else "-" for t in tasks]
         lines.append(f"| *{name}* | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -54,3 +54,17 @@ def test_the_reference_policies_act_as_named():
     moves = rolled.get(("listener", "action")).argmax(-1)
     assert moves.unique().numel() > 1 and (rolled.get(("listener", "action")).sum(-1) == 1).all()
     env.close()
+
+
+def test_the_scripted_listeners_bracket_what_communication_is_worth():
+    # Told the target, the listener beats parking at the centroid, which beats standing still:
+    # the table's levels without and with a useful message (a wrong observation slice or move
+    # index would put the scripted listeners at or below standing still).
+    refs = study.reference_returns("speaker_listener", 20)
+    told, centroid = refs["listener told the target"], refs["listener to the landmarks' centroid"]
+    assert told > centroid + 4 and centroid > refs["standing still"] + 8
+    env = study.recipe.make_env(study.recipe.Config(env="speaker_listener"), num_envs=2)
+    rolled = env.rollout(5, study.ScriptedListener(env.full_action_spec, informed=True))
+    assert (rolled.get(("speaker", "action")).argmax(-1) == 0).all()  # the speaker says nothing
+    assert (rolled.get(("listener", "action")).sum(-1) == 1).all()  # one move, batched over envs
+    env.close()
