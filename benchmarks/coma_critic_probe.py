@@ -19,7 +19,6 @@ The agent is changed in memory only; nothing is written.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -29,17 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import qpd_pettingzoo as recipe  # noqa: E402
-from evaluate import recipe_config  # noqa: E402
-
-
-def load_coma(run: Path):
-    config = json.loads((run / "config.json").read_text())
-    if config.get("method") != "coma":
-        raise SystemExit(f"error: {run} is a {config.get('method')!r} run; the probe reads COMA runs")
-    cfg = recipe_config(recipe, config)
-    agent = recipe.make_agent(cfg, recipe.make_env(cfg, num_envs=1), torch.device("cpu"))
-    agent.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["agent"])
-    return cfg, agent
+from evaluate import checkpoint_agent  # noqa: E402
 
 
 def policy_probs(loss, batch) -> torch.Tensor:
@@ -60,7 +49,7 @@ def agent_gap(q: torch.Tensor) -> tuple[float, float]:
 
 
 def probe(run: Path, envs: int, step_lr: float, seed: int) -> dict:
-    cfg, agent = load_coma(run)
+    cfg, agent = checkpoint_agent(recipe, run, method="coma")
     env = recipe.make_env(cfg, num_envs=envs, seed=seed)
     steps = cfg.max_cycles or recipe.EPISODE_LENGTH[cfg.env]
     with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():

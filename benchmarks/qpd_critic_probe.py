@@ -33,20 +33,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import qpd_pettingzoo as recipe  # noqa: E402
+from evaluate import checkpoint_agent  # noqa: E402
 
 
 def load_run(run: Path, qpd_end: str | None = None):
-    saved = json.loads((run / "config.json").read_text())
-    if qpd_end is not None:
-        saved["qpd_end"] = qpd_end
-    if saved.get("method") != "qpd":
-        raise SystemExit(f"error: {run} is a {saved.get('method')!r} run; the probe reads QPD runs")
-    fields = recipe.Config.__dataclass_fields__
-    cfg = recipe.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()
-                           if k in fields})
-    agent = recipe.make_agent(cfg, recipe.make_env(cfg, num_envs=1), torch.device("cpu"))
-    agent.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["agent"])
-    return cfg, agent
+    overrides = {} if qpd_end is None else {"qpd_end": qpd_end}
+    return checkpoint_agent(recipe, run, method="qpd", **overrides)
 
 
 def critic_values(loss, batch, actions: dict) -> torch.Tensor:

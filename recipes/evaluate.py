@@ -90,6 +90,18 @@ def recipe_config(module: ModuleType, config: dict[str, Any], **overrides: Any):
     return dataclasses.replace(module.Config(**values), **overrides)
 
 
+def checkpoint_agent(module: ModuleType, run: Path, *, method: str, **overrides: Any):
+    """The recipe's ``Config`` and agent as training left them in ``run/checkpoint.pt`` (for the
+    probes that read more than the saved policy); a run of another ``method`` is refused."""
+    config = json.loads((run / "config.json").read_text())
+    if config.get("method") != method:
+        raise SystemExit(f"error: {run} is a {config.get('method')!r} run; the probe reads {method.upper()} runs")
+    cfg = recipe_config(module, config, **overrides)
+    agent = module.make_agent(cfg, module.make_env(cfg, num_envs=1), torch.device("cpu"))
+    agent.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["agent"])
+    return cfg, agent
+
+
 def _hiro_agent(path: Path, policy) -> SimpleNamespace:
     """What the HIRO recipes' evaluate() reads from their agent: the policy and its env transforms."""
     return SimpleNamespace(policy=policy, make_transforms=lambda: policy_transforms(path),
